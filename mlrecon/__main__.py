@@ -1,0 +1,5 @@
+import sys
+
+from mlrecon.cli import main
+
+sys.exit(main())

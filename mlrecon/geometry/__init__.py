@@ -1,0 +1,1 @@
+"""Rigid-body geometry: SE(3), rotations, the continuous 6D rotation representation."""

@@ -1,0 +1,260 @@
+"""The stage contract: ports, params, the stage base class and the stage registry.
+
+A stage is a small class in the style of a Holoscan operator: it declares typed input and output ports and a
+params schema as class attributes, and it has one method, :meth:`Stage.process`, that turns one received
+message into the messages it emits. It keeps whatever state it needs, but touches no clock, no global random
+state and no file of its own: time comes from message log times, randomness from ``context.rng``, files from
+``context.resolve_path``. That is what makes replay deterministic.
+
+Built-in stages live in modules under :mod:`mlrecon.stages` and register themselves with
+:func:`register_stage`; third-party packages add stage classes through the ``mlrecon.stages`` entry-point
+group (each entry point names a :class:`Stage` subclass or a module that registers stages on import).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import Any, ClassVar, Literal, NamedTuple
+
+import numpy as np
+
+QueuePolicy = Literal["block", "drop-oldest", "latest"]
+
+_REQUIRED: Any = object()
+REQUIRED: Any = _REQUIRED
+"""Sentinel default of a param that the graph file must set."""
+
+
+@dataclasses.dataclass(frozen=True)
+class InputPort:
+    """An input port.
+
+    Parameters
+    ----------
+    type : type
+        The payload class the port accepts (one of :mod:`mlrecon.runtime.messages`).
+    doc : str
+        What the port is for.
+    policy : {"block", "drop-oldest", "latest"}
+        Live-mode queue policy when the stage falls behind. Replay ignores it (every message is delivered).
+    queue : int
+        Live-mode queue capacity in messages.
+    cadence_hz : float or None
+        If set, the port consumes at most one message per ``1/cadence_hz`` seconds of *message* time (the
+        first message at or after each tick); the rest are skipped deterministically, in replay and live alike.
+        A graph file may override it per stage with the ``cadence`` key.
+    optional : bool
+        If true, nothing needs to feed the port.
+    """
+
+    type: type
+    doc: str = ""
+    policy: QueuePolicy = "block"
+    queue: int = 8
+    cadence_hz: float | None = None
+    optional: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class OutputPort:
+    """An output port emitting payloads of ``type``."""
+
+    type: type
+    doc: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class Param:
+    """A stage parameter.
+
+    Parameters
+    ----------
+    type : type
+        One of ``bool, int, float, str, list, dict``. An ``int`` is accepted where ``float`` is declared.
+    default : Any
+        Default value, or :data:`REQUIRED`.
+    doc : str
+        One line: what it means, with its unit.
+    min, max : float, optional
+        Inclusive bounds for numbers.
+    choices : tuple, optional
+        Allowed values.
+    path : bool
+        The value is a file path; relative paths resolve against the graph file's folder.
+    """
+
+    type: type
+    default: Any = _REQUIRED
+    doc: str = ""
+    min: float | None = None
+    max: float | None = None
+    choices: tuple[Any, ...] | None = None
+    path: bool = False
+
+    @property
+    def required(self) -> bool:
+        return self.default is _REQUIRED
+
+    def check(self, value: Any) -> str | None:
+        """Return None if ``value`` is valid, else one sentence saying what was expected."""
+        t = self.type
+        ok = isinstance(value, t) and not (t is int and isinstance(value, bool))
+        if t is float and isinstance(value, int) and not isinstance(value, bool):
+            ok = True
+        if not ok:
+            return f"expected {t.__name__}, got {type(value).__name__} {value!r}"
+        if self.choices is not None and value not in self.choices:
+            return f"expected one of {', '.join(map(repr, self.choices))}, got {value!r}"
+        if self.min is not None and value < self.min:
+            return f"expected at least {self.min}, got {value!r}"
+        if self.max is not None and value > self.max:
+            return f"expected at most {self.max}, got {value!r}"
+        return None
+
+
+class Out(NamedTuple):
+    """One emitted message: output port name, log time (ns, the sensor time of the data) and payload."""
+
+    port: str
+    log_time_ns: int
+    payload: Any
+
+
+@dataclasses.dataclass
+class StageContext:
+    """What the runtime hands a stage: its only window on the world.
+
+    Attributes
+    ----------
+    name : str
+        The stage's unique name in the graph.
+    rng : numpy.random.Generator
+        Seeded per stage from the graph seed and the stage name; the only randomness a stage may use.
+    settings : dict
+        Top-level settings shared by several stages (for example ``{"probe": {"mesh": "..."}}``).
+    base_dir : Path
+        Folder of the graph file; relative paths resolve against it.
+    cache_dir : Path
+        Folder where a stage may keep derived data keyed by content hash (view models...).
+    live : bool
+        True in live and realtime modes.
+    log : callable
+        ``log(message)`` reports a warning through the runtime.
+    """
+
+    name: str
+    rng: np.random.Generator
+    settings: dict[str, Any] = dataclasses.field(default_factory=dict)
+    base_dir: Path = Path(".")
+    cache_dir: Path = Path(".mlrecon-cache")
+    live: bool = False
+    log: Callable[[str], None] = print
+
+    def resolve_path(self, path: str | Path) -> Path:
+        """Resolve ``path`` against the graph file's folder (absolute paths are kept)."""
+        p = Path(path).expanduser()
+        return p if p.is_absolute() else (self.base_dir / p).resolve()
+
+    def setting(self, dotted: str, default: Any = None) -> Any:
+        """Look up a top-level setting such as ``"probe.mesh"``."""
+        node: Any = self.settings
+        for key in dotted.split("."):
+            if not isinstance(node, dict) or key not in node:
+                return default
+            node = node[key]
+        return node
+
+
+class Stage:
+    """Base class of every stage.
+
+    Subclasses set ``inputs``, ``outputs`` and ``params`` class attributes, and implement :meth:`process`
+    (stages with inputs) or :meth:`generate` (sources). They may override :meth:`setup` (load models, check
+    files: raise :class:`StageConfigError` with one clear sentence on bad configuration) and :meth:`finish`
+    (emit what is owed at end of stream, for example an offline refiner's whole sequence or a volume).
+
+    ``self.params`` holds the validated params (defaults filled in), ``self.context`` the
+    :class:`StageContext`.
+    """
+
+    type_name: ClassVar[str] = ""
+    inputs: ClassVar[dict[str, InputPort]] = {}
+    outputs: ClassVar[dict[str, OutputPort]] = {}
+    params: ClassVar[dict[str, Param]] = {}
+
+    def __init__(self, params: dict[str, Any], context: StageContext) -> None:
+        self.params = params  # type: ignore[misc]
+        self.context = context
+
+    @property
+    def name(self) -> str:
+        return self.context.name
+
+    def setup(self) -> None:
+        """Called once before the first message."""
+
+    def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
+        """Handle one message received on ``port``; return (or yield) the messages to emit."""
+        return ()
+
+    def generate(self) -> Iterator[Out]:
+        """Sources only: yield messages in non-decreasing log time."""
+        return iter(())
+
+    def finish(self) -> Iterable[Out]:
+        """Called once at end of stream; return the messages still owed."""
+        return ()
+
+    @classmethod
+    def is_source(cls) -> bool:
+        return not cls.inputs
+
+
+class StageConfigError(Exception):
+    """Bad configuration of a stage (a missing file, an unusable model): one sentence, no traceback."""
+
+
+class StageError(Exception):
+    """A stage failed while processing a message."""
+
+
+_REGISTRY: dict[str, type[Stage]] = {}
+
+
+def register_stage(type_name: str) -> Callable[[type[Stage]], type[Stage]]:
+    """Class decorator: register a :class:`Stage` subclass under ``type_name`` (for example ``"track.icg"``)."""
+
+    def deco(cls: type[Stage]) -> type[Stage]:
+        if type_name in _REGISTRY and _REGISTRY[type_name] is not cls:
+            raise ValueError(f"stage type {type_name!r} is registered twice")
+        cls.type_name = type_name
+        _REGISTRY[type_name] = cls
+        return cls
+
+    return deco
+
+
+_LOADED = False
+
+
+def registry() -> dict[str, type[Stage]]:
+    """All stage types: the built-in ones in :mod:`mlrecon.stages` and those of the ``mlrecon.stages``
+    entry-point group. Graph files can name only these; they never import arbitrary modules."""
+    global _LOADED
+    if not _LOADED:
+        _LOADED = True
+        import importlib
+        import pkgutil
+        from importlib.metadata import entry_points
+
+        import mlrecon.stages as builtin
+
+        for mod in sorted(pkgutil.iter_modules(builtin.__path__), key=lambda m: m.name):
+            importlib.import_module(f"mlrecon.stages.{mod.name}")
+        for ep in entry_points(group="mlrecon.stages"):
+            obj = ep.load()
+            if isinstance(obj, type) and issubclass(obj, Stage) and obj.type_name not in _REGISTRY:
+                register_stage(ep.name)(obj)
+    return dict(_REGISTRY)
