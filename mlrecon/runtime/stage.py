@@ -47,6 +47,10 @@ class InputPort:
         A graph file may override it per stage with the ``cadence`` key.
     optional : bool
         If true, nothing needs to feed the port.
+    feedback : bool
+        The port may close a cycle (a re-initialised pose fed back to the tracker). Cycle checks ignore edges
+        into feedback ports; a message fed back at log time t reaches the stage after everything it already
+        handled at t, so replay stays deterministic.
     """
 
     type: type
@@ -55,6 +59,7 @@ class InputPort:
     queue: int = 8
     cadence_hz: float | None = None
     optional: bool = False
+    feedback: bool = False
 
 
 @dataclasses.dataclass(frozen=True)

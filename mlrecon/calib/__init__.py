@@ -1,0 +1,1 @@
+"""Spatial (N-wire) and temporal calibration."""

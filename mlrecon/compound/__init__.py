@@ -1,0 +1,1 @@
+"""Compounding posed B-mode frames into volumes: bin filling, interpolation, hole filling."""

@@ -1,0 +1,1 @@
+"""Metrics: pose accuracy (paper's APE/ARE/MD/MRE/FDR/ADR/TD) and reconstruction quality."""

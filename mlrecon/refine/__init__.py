@@ -1,0 +1,1 @@
+"""Pose refinement: the dual-stage Pose Refiner and classical baselines."""

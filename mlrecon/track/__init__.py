@@ -1,0 +1,1 @@
+"""Markerless probe tracking: reference segmentation, ICG tracking, divergence detection, global re-init."""
