@@ -1,0 +1,429 @@
+"""A CPU tracker after Stoiber et al.'s ICG (Iterative Corresponding Geometry, CVPR 2022).
+
+Per frame, starting from the previous pose, ``n_passes`` correspondence passes are run. Each pass picks the
+precomputed sparse view closest to the current viewing direction (:mod:`mlrecon.track.view_model`), builds
+correspondences, and takes ``n_iterations`` damped Gauss-Newton steps on SE(3):
+
+* depth term: each model surface point ``p`` (camera frame, normal ``n``) is projected into the measured
+  depth image; the measured point ``q`` under it gives the point-to-plane residual ``n . (p - q)``.
+  Points whose measured depth is in front of the model by more than ``occlusion_m`` are occluded (the hand,
+  the phantom) and dropped; correspondences farther than the pass's radius are rejected.
+* region term: along the projected silhouette normal of each contour point, ``2 * line_half + 1`` pixels
+  are read at the pass's scale and classified with foreground / background colour histograms; the
+  silhouette's position along the line is the mean of the discrete contour-location posterior (smoothed
+  step functions as in Stoiber's SRT3D), its variance the residual's variance. The residual is the
+  projected contour point's offset from that mean, in pixels.
+
+The step is ``delta = -(J^T W J + Lambda)^-1 J^T W r`` with a Tikhonov damping ``Lambda`` on rotation and
+translation; the pose is updated on the left, ``T <- exp(delta) T``. Colour histograms are updated after
+every frame with a learning rate. The tracker reports the track as lost (``valid`` false) when too few
+surface points find a non-occluded depth correspondence near the final pose.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from mlrecon.geometry.transforms import se3_exp, skew
+from mlrecon.track.view_model import ViewModel
+
+
+@dataclasses.dataclass
+class ICGConfig:
+    """Tracker settings (SI units; pixel quantities in pixels)."""
+
+    n_passes: int = 4
+    n_iterations: int = 2
+    depth_radii_m: tuple[float, ...] = (0.03, 0.015, 0.008, 0.005)
+    region_scales_px: tuple[float, ...] = (4.0, 2.0, 1.0, 1.0)
+    line_half: int = 8
+    depth_sigma_m: float = 0.002
+    region_sigma_min_px: float = 1.0
+    region_weight: float = 1.0
+    use_region: bool = True
+    occlusion_m: float = 0.01
+    tikhonov_rot: float = 1.0e3
+    tikhonov_trans: float = 1.0e5
+    hist_bits: int = 4
+    hist_learning_rate: float = 0.2
+    min_valid_fraction: float = 0.3
+    min_valid_points: int = 15
+    valid_radius_m: float = 0.01
+
+
+@dataclasses.dataclass
+class TrackResult:
+    """One frame's outcome: pose ``T`` (4, 4) T_C_M, ``valid``, and diagnostics."""
+
+    T: np.ndarray
+    valid: bool
+    valid_fraction: float
+    occluded_fraction: float
+    n_depth: int
+    n_region: int
+
+
+def _project(K: np.ndarray, p: np.ndarray) -> np.ndarray:
+    z = p[:, 2]
+    return np.column_stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]])
+
+
+def depth_correspondences(
+    p: np.ndarray,
+    n: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    radius: float,
+    occlusion: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Measured points under the projected model points.
+
+    Parameters
+    ----------
+    p, n : ndarray
+        (N, 3) model surface points and normals in the camera frame, metres.
+    depth : ndarray
+        (H, W) depth, metres, 0 = no data.
+    K : ndarray
+        (3, 3) intrinsics.
+    radius : float
+        Largest accepted point-to-plane distance, metres.
+    occlusion : float
+        A measurement nearer than the model point by more than this (metres) is an occluder.
+
+    Returns
+    -------
+    q : ndarray
+        (N, 3) measured points (undefined where not ``ok``).
+    ok : ndarray
+        (N,) bool, usable correspondences.
+    occluded : ndarray
+        (N,) bool, points hidden behind a nearer measurement.
+    seen : ndarray
+        (N,) bool, points that project into the image onto a measurement.
+    """
+    H, W = depth.shape
+    N = len(p)
+    q = np.zeros((N, 3))
+    front = p[:, 2] > 1e-3
+    uv = np.full((N, 2), -1.0)
+    uv[front] = _project(K, p[front])
+    ui = np.rint(uv[:, 0]).astype(np.int64)
+    vi = np.rint(uv[:, 1]).astype(np.int64)
+    inside = front & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+    zm = np.zeros(N)
+    zm[inside] = depth[vi[inside], ui[inside]]
+    seen = inside & (zm > 0)
+    q[:, 0] = (ui - K[0, 2]) / K[0, 0] * zm
+    q[:, 1] = (vi - K[1, 2]) / K[1, 1] * zm
+    q[:, 2] = zm
+    occluded = seen & (zm < p[:, 2] - occlusion)
+    dist = np.abs(np.sum(n * (p - q), axis=1))
+    ok = seen & ~occluded & (dist <= radius)
+    return q, ok, occluded, seen
+
+
+def depth_system(p: np.ndarray, n: np.ndarray, q: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton normal equations of point-to-plane residuals ``r = n . (p - q)``.
+
+    For the left perturbation ``p <- p + rho + omega x p`` (with ``n`` rotating along), ``dr/drho = n`` and
+    ``dr/domega = q x n``.
+
+    Returns
+    -------
+    H : ndarray
+        (6, 6) ``sum J^T J / sigma^2``.
+    g : ndarray
+        (6,) ``sum J^T r / sigma^2``.
+    """
+    r = np.sum(n * (p - q), axis=1)
+    J = np.hstack([n, np.cross(q, n)])
+    w = 1.0 / sigma**2
+    return w * (J.T @ J), w * (J.T @ r)
+
+
+def projection_jacobian(K: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(N, 2, 6) derivative of the pixel projection of camera points (N, 3) w.r.t. the left twist."""
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    fx, fy = K[0, 0], K[1, 1]
+    Jp = np.zeros((len(p), 2, 3))
+    Jp[:, 0, 0] = fx / z
+    Jp[:, 0, 2] = -fx * x / z**2
+    Jp[:, 1, 1] = fy / z
+    Jp[:, 1, 2] = -fy * y / z**2
+    Jxi = np.concatenate([np.broadcast_to(np.eye(3), (len(p), 3, 3)), -skew(p)], axis=2)  # (N, 3, 6)
+    return Jp @ Jxi
+
+
+class ColorHistograms:
+    """Foreground / background colour histograms over quantised RGB (``bits`` bits per channel)."""
+
+    def __init__(self, bits: int = 4) -> None:
+        self.bits = bits
+        nb = 1 << (3 * bits)
+        self.fg = np.full(nb, 1.0 / nb)
+        self.bg = np.full(nb, 1.0 / nb)
+        self.initialized = False
+
+    def bins(self, rgb: np.ndarray) -> np.ndarray:
+        """(..., 3) uint8 -> (...,) bin index."""
+        s = 8 - self.bits
+        c = rgb.astype(np.int64) >> s
+        return (c[..., 0] << (2 * self.bits)) | (c[..., 1] << self.bits) | c[..., 2]
+
+    def update(self, fg_rgb: np.ndarray, bg_rgb: np.ndarray, rate: float) -> None:
+        """Blend in histograms of (N, 3) foreground and (M, 3) background colours; rate 1 replaces."""
+        nb = self.fg.size
+        for attr, px in (("fg", fg_rgb), ("bg", bg_rgb)):
+            if len(px) == 0:
+                continue
+            h = np.bincount(self.bins(px), minlength=nb).astype(np.float64) + 0.5
+            h /= h.sum()
+            cur = getattr(self, attr)
+            setattr(self, attr, h if not self.initialized else (1 - rate) * cur + rate * h)
+        self.initialized = True
+
+    def p_foreground(self, rgb: np.ndarray) -> np.ndarray:
+        """Per-pixel posterior ``h_f / (h_f + h_b)`` of (..., 3) uint8 colours."""
+        b = self.bins(rgb)
+        f, g = self.fg[b], self.bg[b]
+        return f / (f + g)
+
+
+def sample_lines(
+    color: np.ndarray, centers: np.ndarray, normals2: np.ndarray, half: int, scale: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Colours along correspondence lines.
+
+    Parameters
+    ----------
+    color : ndarray
+        (H, W, 3) uint8.
+    centers, normals2 : ndarray
+        (N, 2) line centres (u, v) and unit outward normals, pixels.
+    half : int
+        Samples each side of the centre.
+    scale : float
+        Spacing of samples, pixels.
+
+    Returns
+    -------
+    rgb : ndarray
+        (N, 2*half+1, 3) uint8 colours (zeros outside the image).
+    inside : ndarray
+        (N, 2*half+1) bool, sample within the image.
+    """
+    H, W = color.shape[:2]
+    s = np.arange(-half, half + 1, dtype=np.float64) * scale
+    pts = centers[:, None, :] + s[None, :, None] * normals2[:, None, :]
+    ui = np.rint(pts[..., 0]).astype(np.int64)
+    vi = np.rint(pts[..., 1]).astype(np.int64)
+    inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+    rgb = color[np.clip(vi, 0, H - 1), np.clip(ui, 0, W - 1)]
+    rgb[~inside] = 0
+    return rgb, inside
+
+
+def contour_posterior(pf: np.ndarray, scale: float, slope_px: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and variance (pixels) of the contour position along each line.
+
+    Parameters
+    ----------
+    pf : ndarray
+        (N, L) foreground probability of the line samples (inside = negative offsets).
+    scale : float
+        Sample spacing, pixels.
+    slope_px : float
+        Width of the smoothed step functions, pixels.
+
+    Returns
+    -------
+    mean, var : ndarray
+        (N,) offset of the most probable contour position from the line centre (positive = outwards), and
+        its variance, pixels and pixels squared.
+    """
+    N, L = pf.shape
+    half = L // 2
+    s = (np.arange(L) - half) * scale  # sample offsets
+    d = (np.arange(-half + 0.5, half, 1.0)) * scale  # candidate contour positions between samples
+    x = s[None, :] - d[:, None]  # (D, L)
+    hf = 0.5 - 0.45 * np.tanh(x / (2 * slope_px))
+    hb = 1.0 - hf
+    pfc = np.clip(pf, 1e-4, 1 - 1e-4)
+    # log p(d) = sum_j log(hf(s_j - d) pf_j + hb(s_j - d) (1 - pf_j))
+    lp = np.log(hf[None] * pfc[:, None, :] + hb[None] * (1 - pfc[:, None, :])).sum(axis=2)  # (N, D)
+    lp -= lp.max(axis=1, keepdims=True)
+    p = np.exp(lp)
+    p /= p.sum(axis=1, keepdims=True)
+    mean = p @ d
+    var = p @ (d**2) - mean**2
+    return mean, var
+
+
+class ICGTracker:
+    """Frame-to-frame tracker of one rigid object in RGB-D frames.
+
+    Parameters
+    ----------
+    view_model : ViewModel
+        The object's sparse views (model frame).
+    K : ndarray
+        (3, 3) camera intrinsics.
+    config : ICGConfig, optional
+    """
+
+    def __init__(self, view_model: ViewModel, K: np.ndarray, config: ICGConfig | None = None) -> None:
+        self.vm = view_model
+        self.K = np.asarray(K, float)
+        self.cfg = config or ICGConfig()
+        self.hist = ColorHistograms(self.cfg.hist_bits)
+        self.T: np.ndarray | None = None
+
+    @property
+    def tracking(self) -> bool:
+        return self.T is not None
+
+    def reset(self, T_C_M: np.ndarray, color: np.ndarray | None = None) -> None:
+        """Start tracking from ``T_C_M`` (4, 4); with ``color`` (H, W, 3) the histograms are rebuilt."""
+        self.T = np.asarray(T_C_M, float).copy()
+        if color is not None:
+            self.hist = ColorHistograms(self.cfg.hist_bits)
+            self._update_histograms(color, rate=1.0)
+
+    def lose(self) -> None:
+        """Stop tracking (wait for a re-initialisation)."""
+        self.T = None
+
+    def _view_points(self, T: np.ndarray) -> tuple[np.ndarray, ...]:
+        i = self.vm.closest_view(T)
+        R, t = T[:3, :3], T[:3, 3]
+        return (
+            self.vm.surface_points[i] @ R.T + t,
+            self.vm.surface_normals[i] @ R.T,
+            self.vm.contour_points[i] @ R.T + t,
+            self.vm.contour_normals[i] @ R.T,
+        )
+
+    def _contour_lines(self, cp: np.ndarray, cn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Projected contour centres (N, 2), unit image normals (N, 2) and a validity mask (N,)."""
+        ok = (cp[:, 2] > 1e-3) & (cp[:, 2] + 0.001 * cn[:, 2] > 1e-3)
+        c = np.zeros((len(cp), 2))
+        e = np.zeros((len(cp), 2))
+        c[ok] = _project(self.K, cp[ok])
+        e[ok] = _project(self.K, cp[ok] + 0.001 * cn[ok]) - c[ok]
+        nrm = np.linalg.norm(e, axis=1)
+        ok &= nrm > 1e-9
+        e[ok] /= nrm[ok, None]
+        return c, e, ok
+
+    def _update_histograms(self, color: np.ndarray, rate: float) -> None:
+        assert self.T is not None
+        _, _, cp, cn = self._view_points(self.T)
+        c, e, ok = self._contour_lines(cp, cn)
+        if not np.any(ok):
+            return
+        half = self.cfg.line_half
+        rgb, inside = sample_lines(color, c[ok], e[ok], half, 1.0)
+        fg = rgb[:, : half - 1][inside[:, : half - 1]]
+        bg = rgb[:, half + 2 :][inside[:, half + 2 :]]
+        self.hist.update(fg, bg, rate)
+
+    def _region_system(
+        self, color: np.ndarray, cp: np.ndarray, cn: np.ndarray, scale: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+        """Correspondence lines of one pass: centres, normals, mean, variance, validity, count."""
+        c, e, ok = self._contour_lines(cp, cn)
+        H, W = color.shape[:2]
+        ok &= (c[:, 0] >= 0) & (c[:, 0] < W) & (c[:, 1] >= 0) & (c[:, 1] < H)
+        mean = np.zeros(len(cp))
+        var = np.ones(len(cp))
+        if np.any(ok):
+            rgb, inside = sample_lines(color, c[ok], e[ok], self.cfg.line_half, scale)
+            pf = self.hist.p_foreground(rgb)
+            pf[~inside] = 0.5
+            m, v = contour_posterior(pf, scale)
+            # lines with a flat posterior carry no information
+            informative = v < (0.25 * (self.cfg.line_half * scale) ** 2)
+            mean[ok], var[ok] = m, v
+            idx = np.flatnonzero(ok)
+            ok[idx[~informative]] = False
+        return c, e, mean, var, ok, int(np.sum(ok))
+
+    def track(self, color: np.ndarray, depth: np.ndarray) -> TrackResult:
+        """Track one frame from the current pose.
+
+        Parameters
+        ----------
+        color : ndarray
+            (H, W, 3) uint8 RGB.
+        depth : ndarray
+            (H, W) float32 metres, 0 = no data.
+
+        Returns
+        -------
+        TrackResult
+            The new pose; ``valid`` false (and the tracker stopped) when the track is lost.
+        """
+        if self.T is None:
+            return TrackResult(np.eye(4), False, 0.0, 0.0, 0, 0)
+        cfg = self.cfg
+        T = self.T.copy()
+        depth = np.asarray(depth)
+        use_region = cfg.use_region and self.hist.initialized
+        n_d = n_r = 0
+        lam = np.diag([cfg.tikhonov_trans] * 3 + [cfg.tikhonov_rot] * 3)
+        for k in range(cfg.n_passes):
+            radius = cfg.depth_radii_m[min(k, len(cfg.depth_radii_m) - 1)]
+            scale = cfg.region_scales_px[min(k, len(cfg.region_scales_px) - 1)]
+            sp, sn, cp, cn = self._view_points(T)
+            q, ok, _, _ = depth_correspondences(sp, sn, depth, self.K, radius, cfg.occlusion_m)
+            n_d = int(np.sum(ok))
+            if use_region:
+                c0, e0, mu, var, rok, n_r = self._region_system(color, cp, cn, scale)
+            # model points in the model frame of this pass's view, kept fixed across the iterations
+            Tinv_R, Tinv_t = T[:3, :3].T, -T[:3, :3].T @ T[:3, 3]
+            sp_m, sn_m = sp[ok] @ Tinv_R.T + Tinv_t, sn[ok] @ Tinv_R.T
+            q_ok = q[ok]
+            if use_region:
+                cp_m = cp[rok] @ Tinv_R.T + Tinv_t
+                c0r, e0r, mur = c0[rok], e0[rok], mu[rok]
+                wr = cfg.region_weight / np.maximum(var[rok], cfg.region_sigma_min_px**2)
+            for _ in range(cfg.n_iterations):
+                R, t = T[:3, :3], T[:3, 3]
+                H = lam.copy()
+                g = np.zeros(6)
+                if n_d:
+                    p = sp_m @ R.T + t
+                    n = sn_m @ R.T
+                    Hd, gd = depth_system(p, n, q_ok, cfg.depth_sigma_m)
+                    H += Hd
+                    g += gd
+                if use_region and n_r:
+                    pc = cp_m @ R.T + t
+                    if np.all(pc[:, 2] > 1e-3):
+                        x = _project(self.K, pc)
+                        r = np.sum(e0r * (x - c0r), axis=1) - mur
+                        Jx = projection_jacobian(self.K, pc)  # (N, 2, 6)
+                        J = np.einsum("ni,nij->nj", e0r, Jx)
+                        H += (J * wr[:, None]).T @ J
+                        g += (J * wr[:, None]).T @ r
+                if n_d == 0 and n_r == 0:
+                    break
+                delta = -np.linalg.solve(H, g)
+                T = se3_exp(delta) @ T
+        # quality of the final pose
+        sp, sn, _, _ = self._view_points(T)
+        _, ok, occ, seen = depth_correspondences(sp, sn, depth, self.K, cfg.valid_radius_m, cfg.occlusion_m)
+        n_pts = len(sp)
+        frac = float(np.sum(ok)) / max(n_pts, 1)
+        occ_frac = float(np.sum(occ)) / max(n_pts, 1)
+        valid = frac >= cfg.min_valid_fraction and int(np.sum(ok)) >= cfg.min_valid_points
+        if valid:
+            self.T = T
+            if cfg.use_region:
+                self._update_histograms(color, cfg.hist_learning_rate)
+        else:
+            self.T = None
+        return TrackResult(T, valid, frac, occ_frac, n_d, n_r)
