@@ -1,0 +1,428 @@
+"""Triangle meshes: STL loading (binary and ASCII), primitives and the default linear-probe model.
+
+All meshes are in metres. The probe frame {P} convention (DESIGN.md / common notes): origin at the centre of
+the transducer face, x along the array (lateral), z out of the face into the tissue (axial), y = z cross x
+(elevational); the handle extends towards -z.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import struct
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mlrecon.errors import UserError
+
+
+@dataclasses.dataclass
+class Mesh:
+    """An indexed triangle mesh.
+
+    Attributes
+    ----------
+    vertices : ndarray
+        (N, 3) float64 vertex positions, metres.
+    faces : ndarray
+        (M, 3) int64 vertex indices per triangle, counter-clockwise seen from outside.
+    face_colors : ndarray or None
+        (M, 3) uint8 RGB per face, or None (the renderer then uses its default colour).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    face_colors: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.vertices = np.ascontiguousarray(self.vertices, dtype=np.float64).reshape(-1, 3)
+        self.faces = np.ascontiguousarray(self.faces, dtype=np.int64).reshape(-1, 3)
+        if self.face_colors is not None:
+            self.face_colors = np.ascontiguousarray(self.face_colors, dtype=np.uint8).reshape(-1, 3)
+            if len(self.face_colors) != len(self.faces):
+                raise ValueError(f"{len(self.face_colors)} face colours for {len(self.faces)} faces")
+        if len(self.faces) and (self.faces.min() < 0 or self.faces.max() >= len(self.vertices)):
+            raise ValueError("mesh faces index vertices that do not exist")
+
+    @property
+    def triangles(self) -> np.ndarray:
+        """(M, 3, 3) vertex positions of every triangle, metres."""
+        return self.vertices[self.faces]
+
+    def face_normals(self) -> np.ndarray:
+        """(M, 3) unit outward normals (by the counter-clockwise winding); zero for degenerate faces."""
+        tri = self.triangles
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        norm = np.linalg.norm(n, axis=1, keepdims=True)
+        return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+    def transformed(self, T: np.ndarray) -> Mesh:
+        """The mesh moved by the 4x4 transform ``T`` (new vertices = T @ old)."""
+        T = np.asarray(T, float)
+        v = self.vertices @ T[:3, :3].T + T[:3, 3]
+        faces = self.faces if np.linalg.det(T[:3, :3]) > 0 else self.faces[:, ::-1]
+        return Mesh(v, faces.copy(), None if self.face_colors is None else self.face_colors.copy())
+
+    def with_color(self, rgb: Sequence[int]) -> Mesh:
+        """A copy whose faces all have colour ``rgb``."""
+        c = np.tile(np.asarray(rgb, np.uint8).reshape(1, 3), (len(self.faces), 1))
+        return Mesh(self.vertices.copy(), self.faces.copy(), c)
+
+    def sha256(self) -> str:
+        """Content hash of vertices and faces (for cache keys and recording metadata)."""
+        h = hashlib.sha256()
+        h.update(self.vertices.astype("<f8").tobytes())
+        h.update(self.faces.astype("<i8").tobytes())
+        return h.hexdigest()
+
+
+def merge(meshes: Sequence[Mesh]) -> Mesh:
+    """Concatenate meshes into one (faces re-indexed; colours kept, grey where a part has none)."""
+    verts, faces, colors = [], [], []
+    offset = 0
+    any_color = any(m.face_colors is not None for m in meshes)
+    for m in meshes:
+        verts.append(m.vertices)
+        faces.append(m.faces + offset)
+        offset += len(m.vertices)
+        if any_color:
+            colors.append(m.face_colors if m.face_colors is not None else np.full((len(m.faces), 3), 160))
+    return Mesh(
+        np.concatenate(verts) if verts else np.zeros((0, 3)),
+        np.concatenate(faces) if faces else np.zeros((0, 3), np.int64),
+        np.concatenate(colors).astype(np.uint8) if any_color else None,
+    )
+
+
+def bounding_box_dims(mesh: Mesh) -> np.ndarray:
+    """(3,) axis-aligned bounding-box extents along x, y, z, metres (``d_M`` of the divergence threshold)."""
+    if len(mesh.vertices) == 0:
+        return np.zeros(3)
+    return np.asarray(mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0), float)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# STL
+# ---------------------------------------------------------------------------------------------------------
+
+_STL_DTYPE = np.dtype([("normal", "<f4", (3,)), ("v", "<f4", (3, 3)), ("attr", "<u2")])
+
+
+def _weld(tri: np.ndarray, decimals: int = 9) -> Mesh:
+    """Triangle soup (M, 3, 3) -> indexed mesh, merging vertices equal to ``decimals`` places."""
+    flat = tri.reshape(-1, 3)
+    key = np.round(flat, decimals)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    # first: index of the first original coordinate of each welded vertex (not the rounded one).
+    return Mesh(flat[first], inverse.reshape(-1, 3))
+
+
+def _looks_ascii(data: bytes) -> bool:
+    if not data[:5].lower() == b"solid":
+        return False
+    if len(data) >= 84:
+        n = struct.unpack("<I", data[80:84])[0]
+        if 84 + 50 * n == len(data):
+            return False  # a binary STL whose header happens to start with "solid"
+    return b"facet" in data[:4096].lower() or len(data) < 84
+
+
+def load_stl(path: str | Path, scale: float = 1e-3) -> Mesh:
+    """Read a binary or ASCII STL file.
+
+    Parameters
+    ----------
+    path : path
+        The STL file.
+    scale : float
+        Factor from file units to metres; STL files (PLUS, CAD) are usually in millimetres, hence 1e-3.
+
+    Returns
+    -------
+    Mesh
+        Welded indexed mesh in metres.
+
+    Raises
+    ------
+    UserError
+        The file is missing, truncated or not STL.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"{p}: no such STL file")
+    data = p.read_bytes()
+    if _looks_ascii(data):
+        text = data.decode("ascii", errors="replace").split()
+        vals = [text[i + 1 : i + 4] for i, tok in enumerate(text) if tok.lower() == "vertex"]
+        try:
+            v = np.array(vals, dtype=np.float64)
+        except ValueError:
+            raise UserError(f"{p}: ASCII STL has a vertex line that is not three numbers") from None
+        if len(v) == 0 or len(v) % 3:
+            raise UserError(f"{p}: ASCII STL has {len(v)} vertices, expected a positive multiple of 3")
+        tri = v.reshape(-1, 3, 3)
+    else:
+        if len(data) < 84:
+            raise UserError(f"{p}: {len(data)} bytes is too short for a binary STL (84-byte header)")
+        n = struct.unpack("<I", data[80:84])[0]
+        if n == 0 or len(data) < 84 + 50 * n:
+            raise UserError(f"{p}: binary STL declares {n} triangles but holds {(len(data) - 84) // 50}")
+        rec = np.frombuffer(data, dtype=_STL_DTYPE, count=n, offset=84)
+        tri = rec["v"].astype(np.float64)
+    if not np.all(np.isfinite(tri)):
+        raise UserError(f"{p}: STL has non-finite vertex coordinates")
+    return _weld(tri * float(scale))
+
+
+def save_stl(path: str | Path, mesh: Mesh, scale: float = 1e3, ascii: bool = False) -> None:
+    """Write ``mesh`` as STL, multiplying coordinates by ``scale`` (metres -> mm by default)."""
+    tri = mesh.triangles * scale
+    n = mesh.face_normals()
+    if ascii:
+        lines = ["solid mlrecon"]
+        for t, nn in zip(tri, n, strict=True):
+            lines.append(f"  facet normal {nn[0]:.6e} {nn[1]:.6e} {nn[2]:.6e}")
+            lines.append("    outer loop")
+            lines.extend(f"      vertex {x:.9e} {y:.9e} {z:.9e}" for x, y, z in t)
+            lines.append("    endloop")
+            lines.append("  endfacet")
+        lines.append("endsolid mlrecon")
+        Path(path).write_text("\n".join(lines) + "\n")
+        return
+    rec = np.zeros(len(tri), dtype=_STL_DTYPE)
+    rec["normal"] = n
+    rec["v"] = tri
+    header = b"mlrecon binary STL".ljust(80, b" ")
+    Path(path).write_bytes(header + struct.pack("<I", len(tri)) + rec.tobytes())
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Primitives
+# ---------------------------------------------------------------------------------------------------------
+
+
+def make_box(size: Sequence[float], center: Sequence[float] = (0.0, 0.0, 0.0)) -> Mesh:
+    """Axis-aligned box with extents ``size`` (3,) metres centred at ``center`` (12 outward triangles)."""
+    sx, sy, sz = (0.5 * float(s) for s in size)
+    v = np.array([[x, y, z] for z in (-sz, sz) for y in (-sy, sy) for x in (-sx, sx)], float) + np.asarray(
+        center, float
+    )
+    # vertex index = x_bit + 2*y_bit + 4*z_bit
+    f = [
+        (0, 2, 1), (1, 2, 3),  # -z
+        (4, 5, 6), (5, 7, 6),  # +z
+        (0, 1, 4), (1, 5, 4),  # -y
+        (2, 6, 3), (3, 6, 7),  # +y
+        (0, 4, 2), (2, 4, 6),  # -x
+        (1, 3, 5), (3, 7, 5),  # +x
+    ]  # fmt: skip
+    return Mesh(v, np.array(f))
+
+
+def make_frustum(
+    bottom: Sequence[float], top: Sequence[float], z0: float, z1: float, segments: int = 0
+) -> Mesh:
+    """A closed prism between two axis-aligned rectangles or ellipses stacked along z.
+
+    Parameters
+    ----------
+    bottom, top : (2,) float
+        Full x and y extents of the section at ``z0`` and at ``z1``, metres.
+    z0, z1 : float
+        z of the two sections, metres, ``z0 < z1``.
+    segments : int
+        0 for a rectangular section, else the number of segments of an elliptical section.
+    """
+    if segments == 0:
+        ang = np.array([-0.75, -0.25, 0.25, 0.75]) * np.pi
+        ring = np.stack([np.sign(np.cos(ang)), np.sign(np.sin(ang))], axis=1) * 0.5
+    else:
+        ang = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+        ring = np.stack([np.cos(ang), np.sin(ang)], axis=1) * 0.5
+    n = len(ring)
+    b = np.column_stack([ring * np.asarray(bottom, float), np.full(n, z0)])
+    t = np.column_stack([ring * np.asarray(top, float), np.full(n, z1)])
+    v = np.vstack([b, t, [[0, 0, z0]], [[0, 0, z1]]])
+    i = np.arange(n)
+    j = (i + 1) % n
+    cb, ct = 2 * n, 2 * n + 1
+    sides = np.concatenate([np.stack([i, j, n + j], 1), np.stack([i, n + j, n + i], 1)])
+    caps = np.concatenate([np.stack([np.full(n, cb), j, i], 1), np.stack([np.full(n, ct), n + i, n + j], 1)])
+    return Mesh(v, np.concatenate([sides, caps]))
+
+
+def make_cylinder(radius: float, z0: float, z1: float, segments: int = 24) -> Mesh:
+    """Closed cylinder of ``radius`` metres along z from ``z0`` to ``z1``."""
+    d = 2 * radius
+    return make_frustum((d, d), (d, d), z0, z1, segments)
+
+
+def make_grid(heights: np.ndarray, x: np.ndarray, y: np.ndarray) -> Mesh:
+    """Height field z = heights[j, i] at (x[i], y[j]) as a triangle mesh facing +z, metres."""
+    X, Y = np.meshgrid(x, y)
+    v = np.column_stack([X.ravel(), Y.ravel(), np.asarray(heights, float).ravel()])
+    nx = len(x)
+    jj, ii = np.meshgrid(np.arange(len(y) - 1), np.arange(nx - 1), indexing="ij")
+    a = (jj * nx + ii).ravel()
+    f = np.concatenate([np.stack([a, a + 1, a + nx + 1], 1), np.stack([a, a + nx + 1, a + nx], 1)])
+    return Mesh(v, f)
+
+
+def make_linear_probe(
+    face_width: float = 0.046,
+    face_thickness: float = 0.020,
+    head_length: float = 0.032,
+    handle_length: float = 0.095,
+    cable_length: float = 0.030,
+) -> Mesh:
+    """The project's default linear ultrasound probe, in the probe frame {P}, metres.
+
+    Shaped like a common 38-40 mm linear-array probe (about 46 x 20 mm head, 157 mm long): a head whose
+    lens (the transducer face, centred at the origin, normal +z) is slightly narrower than the shell, a
+    handle tapering towards -z, a cable strain relief, and an orientation ridge on the +x side of the head
+    that breaks the 180-degree symmetry about z (as the notch of a real probe does).
+
+    Parameters
+    ----------
+    face_width, face_thickness : float
+        Head extents along x (array) and y (elevation), metres.
+    head_length, handle_length, cable_length : float
+        Lengths of the three parts along -z, metres.
+
+    Returns
+    -------
+    Mesh
+        Probe mesh with per-face colours (dark grey shell, lighter lens, black cable).
+    """
+    lens_depth = 0.002
+    lens = make_frustum(
+        (face_width * 0.86, face_thickness * 0.62),
+        (face_width * 0.9, face_thickness * 0.7),
+        -lens_depth,
+        0.0,
+        0,
+    ).with_color((140, 140, 132))
+    head = make_frustum(
+        (face_width * 0.82, face_thickness * 0.85),
+        (face_width, face_thickness),
+        -head_length,
+        -lens_depth,
+        0,
+    ).with_color((70, 72, 78))
+    z_h0 = -head_length - handle_length
+    handle = make_frustum(
+        (face_width * 0.48, face_thickness * 0.95),
+        (face_width * 0.82, face_thickness * 0.85),
+        z_h0,
+        -head_length,
+        16,
+    ).with_color((78, 80, 86))
+    cable = make_cylinder(0.0055, z_h0 - cable_length, z_h0 + 0.002, 16).with_color((25, 25, 25))
+    ridge = make_box((0.004, 0.006, 0.012), (face_width * 0.5 + 0.0015, 0.0, -0.012)).with_color(
+        (200, 60, 40)
+    )
+    return merge([lens, head, handle, cable, ridge])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Probe frame of an arbitrary mesh
+# ---------------------------------------------------------------------------------------------------------
+
+
+def probe_frame_from_mesh(mesh: Mesh, end_fraction: float = 0.15) -> np.ndarray:
+    """Estimate T_M_P, the probe frame {P} in the mesh's own coordinates, from the shape alone.
+
+    The rule (documented in docs/simulator.md) assumes only that a probe is elongated and that its head is
+    wider than its handle end:
+
+    1. The long axis is the principal axis of largest spread of the surface area (area-weighted PCA of the
+       triangle centroids).
+    2. The transducer face is at the end of that axis whose end slab (the last ``end_fraction`` of the
+       length) has the larger lateral extent; +z of {P} points from the mesh out through that end.
+    3. The array (x) is the principal axis of largest extent within that end slab, orthogonal to z; its sign
+       is the side towards which the surface area is skewed (positive third moment), which for the default
+       probe is the side of its orientation ridge.
+    4. The origin is the centre of the face: the slab's extent centre in x and y, at the mesh's extreme
+       along z.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Any closed or open probe surface, metres.
+    end_fraction : float
+        Fraction of the length taken as each end slab.
+
+    Returns
+    -------
+    ndarray
+        (4, 4) rigid T_M_P; ``mesh.transformed(invert(T_M_P))`` is the mesh in {P}.
+    """
+    tri = mesh.triangles
+    if len(tri) == 0:
+        raise UserError("the probe mesh has no triangles")
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    cen = tri.mean(axis=1)
+    w = area / max(area.sum(), 1e-30)
+    mu = (w[:, None] * cen).sum(0)
+    c = cen - mu
+    cov = (w[:, None, None] * c[:, :, None] * c[:, None, :]).sum(0)
+    _, vecs = np.linalg.eigh(cov)
+    axis = vecs[:, 2]
+    v = mesh.vertices
+    s = (v - mu) @ axis
+    lo, hi = s.min(), s.max()
+    length = hi - lo
+    if length <= 0:
+        raise UserError("the probe mesh is degenerate (zero length)")
+
+    def lateral_extent(sel: np.ndarray) -> float:
+        pts = v[sel] - mu
+        pts = pts - np.outer(pts @ axis, axis)
+        return float(np.linalg.norm(pts.max(0) - pts.min(0)))
+
+    low_sel = s <= lo + end_fraction * length
+    high_sel = s >= hi - end_fraction * length
+    z = axis if lateral_extent(high_sel) >= lateral_extent(low_sel) else -axis
+    sel = high_sel if z is axis else low_sel
+    # Refine z as the mean normal of the face: triangles near the extreme that face outwards along z.
+    tip = (cen - mu) @ z
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # length = 2 * area
+    nz = n @ z
+    n = n * np.where(nz < 0, -1.0, 1.0)[:, None]  # sign-agnostic: STL windings are not always consistent
+    nn = np.linalg.norm(n, axis=1)
+    near = (tip >= tip.max() - 0.03 * length) & (np.abs(nz) > 0.7 * np.maximum(nn, 1e-30))
+    if near.any():
+        zr = n[near].sum(0)
+        z = zr / np.linalg.norm(zr)
+    # Array direction: largest spread of the face slab orthogonal to z.
+    pts = v[sel] - mu
+    pts = pts - np.outer(pts @ z, z)
+    cs = pts - pts.mean(0)
+    _, pv = np.linalg.eigh(cs.T @ cs)
+    x = pv[:, 2] - (pv[:, 2] @ z) * z
+    x /= np.linalg.norm(x)
+    # Sign of x: the side towards which the surface area is skewed (the orientation mark of the default
+    # probe); a shape-intrinsic choice, so it does not depend on how the mesh happens to be posed.
+    if float(np.sum(area * ((cen - mu) @ x) ** 3)) < 0:
+        x = -x
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], axis=1)
+    # Face centre: extent centre in x and y of the vertices within 2 % of the length of the extreme.
+    d = v - mu
+    top = d @ z
+    face = top >= top.max() - 0.02 * length
+    px, py = d[face] @ x, d[face] @ y
+    origin = mu + 0.5 * (px.max() + px.min()) * x + 0.5 * (py.max() + py.min()) * y + top.max() * z
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = origin
+    return T
+
+
+def face_width_of(mesh_in_P: Mesh, depth: float = 0.003) -> float:
+    """Extent along x of the part of a probe mesh (in {P}) within ``depth`` metres of its face, metres."""
+    v = mesh_in_P.vertices
+    sel = v[:, 2] >= v[:, 2].max() - depth
+    return float(v[sel, 0].max() - v[sel, 0].min())
