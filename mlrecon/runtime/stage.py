@@ -26,6 +26,10 @@ _REQUIRED: Any = object()
 REQUIRED: Any = _REQUIRED
 """Sentinel default of a param that the graph file must set."""
 
+ANY: type = object
+"""Port type of generic stages (``util.passthrough``, sinks): an input accepts any payload; an output of type
+ANY carries the type of the stage's inputs (the validator infers it from the channels feeding the stage)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class InputPort:
@@ -43,7 +47,8 @@ class InputPort:
         Live-mode queue capacity in messages.
     cadence_hz : float or None
         If set, the port consumes at most one message per ``1/cadence_hz`` seconds of *message* time (the
-        first message at or after each tick); the rest are skipped deterministically, in replay and live alike.
+        first message at or after each tick); the rest are skipped deterministically, in replay and live
+        alike.
         A graph file may override it per stage with the ``cadence`` key.
     optional : bool
         If true, nothing needs to feed the port.
@@ -147,6 +152,10 @@ class StageContext:
         True in live and realtime modes.
     log : callable
         ``log(message)`` reports a warning through the runtime.
+    inputs, outputs : dict
+        The stage's port -> channel wiring from the graph file (sinks name what they write after it).
+    write_roots : tuple of Path
+        Folders a ``sink.*`` stage may write files under (see :meth:`writable_path`); empty = none.
     """
 
     name: str
@@ -156,11 +165,31 @@ class StageContext:
     cache_dir: Path = Path(".mlrecon-cache")
     live: bool = False
     log: Callable[[str], None] = print
+    inputs: dict[str, str] = dataclasses.field(default_factory=dict)
+    outputs: dict[str, str] = dataclasses.field(default_factory=dict)
+    write_roots: tuple[Path, ...] = ()
 
     def resolve_path(self, path: str | Path) -> Path:
         """Resolve ``path`` against the graph file's folder (absolute paths are kept)."""
         p = Path(path).expanduser()
         return p if p.is_absolute() else (self.base_dir / p).resolve()
+
+    def writable_path(self, path: str | Path) -> Path:
+        """Resolve ``path`` like :meth:`resolve_path` and check it lies under one of ``write_roots``.
+
+        Raises
+        ------
+        StageConfigError
+            If the resolved path (symlinks followed) is outside every allowed folder.
+        """
+        p = self.resolve_path(path).resolve()
+        for root in self.write_roots:
+            if p.is_relative_to(Path(root).resolve()):
+                return p
+        allowed = ", ".join(str(r) for r in self.write_roots) or "none"
+        raise StageConfigError(
+            f"stage {self.name!r} may not write {p}: it is outside the allowed folders ({allowed})"
+        )
 
     def setting(self, dotted: str, default: Any = None) -> Any:
         """Look up a top-level setting such as ``"probe.mesh"``."""
@@ -188,6 +217,8 @@ class Stage:
     inputs: ClassVar[dict[str, InputPort]] = {}
     outputs: ClassVar[dict[str, OutputPort]] = {}
     params: ClassVar[dict[str, Param]] = {}
+    variadic_inputs: ClassVar[InputPort | None] = None
+    """If set, the graph may wire input ports of any name not in ``inputs``; each gets this spec."""
 
     def __init__(self, params: dict[str, Any], context: StageContext) -> None:
         self.params = params  # type: ignore[misc]
@@ -196,6 +227,12 @@ class Stage:
     @property
     def name(self) -> str:
         return self.context.name
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The validated param values (the dict ``self.params``, typed as values for type checkers)."""
+        values: dict[str, Any] = self.params  # type: ignore[assignment]
+        return values
 
     def setup(self) -> None:
         """Called once before the first message."""
@@ -212,9 +249,19 @@ class Stage:
         """Called once at end of stream; return the messages still owed."""
         return ()
 
+    def close(self) -> None:
+        """Release what :meth:`setup` acquired (a sink's open file). The runtime calls it once at the very
+        end, also after a failure or an interrupt, and when ``on_error: restart`` replaces the instance."""
+
     @classmethod
     def is_source(cls) -> bool:
-        return not cls.inputs
+        return not cls.inputs and cls.variadic_inputs is None
+
+    @classmethod
+    def input_spec(cls, port: str) -> InputPort | None:
+        """The spec of input ``port`` (a declared one or the variadic spec), None if the port is unknown."""
+        spec = cls.inputs.get(port)
+        return spec if spec is not None else cls.variadic_inputs
 
 
 class StageConfigError(Exception):
@@ -229,7 +276,7 @@ _REGISTRY: dict[str, type[Stage]] = {}
 
 
 def register_stage(type_name: str) -> Callable[[type[Stage]], type[Stage]]:
-    """Class decorator: register a :class:`Stage` subclass under ``type_name`` (for example ``"track.icg"``)."""
+    """Class decorator: register a :class:`Stage` subclass under ``type_name`` (e.g. ``"track.icg"``)."""
 
     def deco(cls: type[Stage]) -> type[Stage]:
         if type_name in _REGISTRY and _REGISTRY[type_name] is not cls:

@@ -1,0 +1,258 @@
+"""``mlrecon run [PIPELINE] [--input REC.mcap] [--output OUT.mcap] [--set ...] [--rerun | --rrd FILE]
+[--realtime | --live] [--json]``: run a pipeline graph and say where its outputs are."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from mlrecon.errors import UserError
+from mlrecon.runtime.graph import GraphError
+
+DEFAULT_PIPELINE = Path("pipeline.yaml")
+EXIT_SIGNAL: dict[int, int] = {int(signal.SIGINT): 130, int(signal.SIGTERM): 143}
+
+
+def default_input() -> Path | None:
+    """The recording ``mlrecon run`` replays when no ``--input`` is given: ``recordings/default.mcap`` if it
+    exists, else none (a graph with a source stage then runs on its own)."""
+    p = Path("recordings") / "default.mcap"
+    return p if p.is_file() else None
+
+
+def default_output(pipeline: Path, input_path: Path | None) -> Path:
+    """``recordings/<input-stem>.out.mcap`` for a replay, ``out/<pipeline-stem>.mcap`` otherwise."""
+    if input_path is not None:
+        return Path("recordings") / f"{input_path.name.removesuffix('.mcap')}.out.mcap"
+    return Path("out") / f"{pipeline.stem}.mcap"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "pipeline", nargs="?", type=Path, default=None, help="graph file (default ./pipeline.yaml)"
+    )
+    p.add_argument(
+        "--input",
+        "-i",
+        type=Path,
+        default=None,
+        metavar="REC.mcap",
+        help="recording to replay (default: the project's default recording, if any)",
+    )
+    p.add_argument(
+        "--no-input", action="store_true", help="run on source stages only, even if a default exists"
+    )
+    p.add_argument(
+        "--output",
+        "-o",
+        type=Path,
+        default=None,
+        metavar="OUT.mcap",
+        help="where to record (default recordings/<input>.out.mcap or out/<pipeline>.mcap)",
+    )
+    p.add_argument("--no-output", action="store_true", help="record nothing")
+    p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="STAGE.PARAM=VALUE",
+        help="override a param or a top-level setting (repeatable)",
+    )
+    viz = p.add_mutually_exclusive_group()
+    viz.add_argument("--rerun", action="store_true", help="log every channel to a spawned Rerun viewer")
+    viz.add_argument(
+        "--rrd", type=Path, default=None, metavar="FILE", help="log every channel to a Rerun .rrd file"
+    )
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--realtime", action="store_true", help="replay at recorded speed with live semantics")
+    mode.add_argument("--live", action="store_true", help="device / wall time, bounded queues per port")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="live / realtime: stop after S seconds of wall time",
+    )
+    p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd", help="recording chunks")
+    p.add_argument(
+        "--allow-write",
+        action="append",
+        type=Path,
+        default=[],
+        metavar="DIR",
+        help="an extra folder sink stages may write into (repeatable)",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+class _Signals:
+    """Turn SIGINT / SIGTERM into a clean stop of the scheduler (the recording is finished properly)."""
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._target: Any = None
+        self._old: dict[int, Any] = {}
+
+    def install(self) -> None:
+        for sig in EXIT_SIGNAL:
+            self._old[sig] = signal.signal(sig, self._handle)
+
+    def attach(self, scheduler: Any) -> None:
+        self._target = scheduler
+        if self.received is not None:
+            scheduler.stop()
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.received is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # a second Ctrl-C: give up waiting
+        self.received = signum
+        if self._target is not None:
+            self._target.stop()
+
+    def restore(self) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def _stats_table(stats: list[dict[str, Any]]) -> str:
+    head = (
+        f"{'stage':24s} {'in':>8s} {'out':>8s} {'drops':>7s} {'skip':>7s} {'errors':>6s} "
+        f"{'p50 ms':>8s} {'p99 ms':>8s}"
+    )
+    rows = [head]
+    for s in stats:
+        rows.append(
+            f"{s['stage'][:24]:24s} {s['messages_in']:8d} {s['messages_out']:8d} {s['drops']:7d} "
+            f"{s['cadence_skipped']:7d} {s['errors']:6d} {s['latency_p50_s'] * 1e3:8.3f} "
+            f"{s['latency_p99_s'] * 1e3:8.3f}"
+        )
+    return "\n".join(rows)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mlrecon.runtime.channels import recording_channels
+    from mlrecon.runtime.scheduler import Scheduler, SetupFailed, default_write_roots
+    from mlrecon.runtime.validate import load
+
+    pipeline: Path = args.pipeline or DEFAULT_PIPELINE
+    if not pipeline.is_file():
+        raise UserError(f"{pipeline}: no such pipeline file" + ("" if args.pipeline else " (give PIPELINE)"))
+    input_path: Path | None = None if args.no_input else (args.input or default_input())
+    if args.input is not None and not args.input.is_file():
+        raise UserError(f"{args.input}: no such recording (--input)")
+    rec_channels = recording_channels(input_path) if input_path is not None else {}
+    try:
+        graph = load(pipeline, args.sets, rec_channels)
+    except GraphError as e:
+        for prob in e.problems:
+            print(str(prob), file=sys.stderr)
+        raise UserError(f"{pipeline}: {len(e.problems)} problem(s) in the graph; nothing was run") from None
+
+    output: Path | None = None if args.no_output else (args.output or default_output(pipeline, input_path))
+    if output is not None and input_path is not None and output.resolve() == input_path.resolve():
+        raise UserError(f"--output {output} is the input recording; choose another file")
+    mode = "live" if args.live else "realtime" if args.realtime else "replay"
+    roots = default_write_roots(graph.base_dir) + tuple(p.resolve() for p in args.allow_write)
+    if output is not None:
+        roots += (output.resolve().parent,)
+
+    signals = _Signals()
+    signals.install()
+    recorder = sink = None
+    try:
+        if output is not None:
+            from mlrecon.io.mcap_io import Recorder
+
+            output.parent.mkdir(parents=True, exist_ok=True)
+            recorder = Recorder(output, compression=args.compression)
+            recorder.add_metadata(
+                "mlrecon.run",
+                {
+                    "pipeline": str(pipeline),
+                    "input": str(input_path or ""),
+                    "mode": mode,
+                    "seed": str(graph.seed),
+                    "sets": json.dumps(args.sets),
+                },
+            )
+        if args.rerun or args.rrd is not None:
+            from mlrecon.runtime.rerun_sink import RerunSink
+
+            sink = RerunSink(spawn=bool(args.rerun), rrd_path=str(args.rrd) if args.rrd else None)
+
+        def warn(message: str) -> None:
+            print(f"mlrecon: warning: {message}", file=sys.stderr)
+
+        sched = Scheduler(
+            graph,
+            input_path=input_path,
+            recorder=recorder,
+            sink=sink,
+            mode=mode,
+            write_roots=roots,
+            duration_s=args.duration,
+            log=warn,
+        )
+        signals.attach(sched)
+        if not args.json:
+            src = f"{input_path}" if input_path else "source stages"
+            print(
+                f"mlrecon: running {pipeline} ({len(graph.nodes)} stages, {mode}) on {src}", file=sys.stderr
+            )
+        t0 = time.perf_counter()
+        try:
+            result = sched.run()
+        except SetupFailed as e:
+            raise UserError(str(e)) from None
+        wall = time.perf_counter() - t0
+    finally:
+        if recorder is not None:
+            recorder.close()
+        if sink is not None:
+            sink.close()
+        signals.restore()
+
+    code = 0
+    if result.error is not None:
+        code = 1
+    elif signals.received is not None:
+        code = EXIT_SIGNAL[signals.received]
+    summary: dict[str, Any] = {
+        "pipeline": str(pipeline),
+        "input": str(input_path) if input_path else None,
+        "output": str(output) if output else None,
+        "rrd": str(args.rrd) if args.rrd else None,
+        "mode": mode,
+        "messages": result.messages,
+        "wall_s": wall,
+        "stats": result.stats,
+        "first_ns": result.first_ns,
+        "last_ns": result.last_ns,
+        "interrupted": result.stopped is not None,
+        "error": str(result.error) if result.error else None,
+        "warnings": result.warnings,
+        "exit_code": code,
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(_stats_table(result.stats), file=sys.stderr)
+        if result.error is not None:
+            print(f"mlrecon: {result.error}", file=sys.stderr)
+        if result.stopped:
+            print(
+                f"mlrecon: interrupted by signal {signals.received}; the recording is closed", file=sys.stderr
+            )
+        print(f"mlrecon: {result.messages} messages in {wall:.2f} s")
+        if output is not None:
+            print(f"mlrecon: recorded to {output}")
+        if args.rrd is not None:
+            print(f"mlrecon: Rerun log in {args.rrd}")
+    return code
