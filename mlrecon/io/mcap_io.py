@@ -1,30 +1,72 @@
 """MCAP recording and replay of typed payloads (see :mod:`mlrecon.runtime.messages`).
 
-:class:`Recorder` writes payloads with protobuf schemas (Foxglove's where they exist) into zstd or lz4
-chunks, closing a chunk at least every ``flush_interval_s`` of wall time so that a crash loses at most about
-that much. :func:`read` streams (channel, log_time_ns, payload) in log-time order without loading the file.
+:class:`Recorder` writes payloads with protobuf schemas (Foxglove's where they exist, each with its full
+``FileDescriptorSet``) into zstd or lz4 chunks. A chunk closes when it reaches ``chunk_size`` bytes, when
+its log-time span reaches ``chunk_span_s``, and (unless disabled) when it has been open for
+``flush_interval_s`` of wall time; a background timer does the last even when no message arrives, so a
+crash (SIGKILL, power cut of the process) loses at most about that much. Schema and channel records are
+written outside chunks, ahead of the chunk that first uses them, so a damaged chunk never hides a channel.
+No wall-clock value is written: publish_time = log_time, and with ``flush_interval_s=None`` the chunk
+boundaries depend only on the written sequence, so identical write sequences give identical bytes.
+
+:func:`read` / :func:`read_raw` stream messages in log-time order without loading the file, through
+:class:`mlrecon.io.mcap_recover.McapSource`: files without a summary (a killed writer) are recovered by a
+scan, damaged chunks are skipped with a :class:`~mlrecon.io.mcap_recover.RecordingWarning`.
 """
 
 from __future__ import annotations
 
+import os
+import struct
+import threading
 import time
+import weakref
+import zlib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from mcap.reader import make_reader
-from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import CompressionType, Writer
+import lz4.frame
+import zstandard
 from google.protobuf import descriptor_pb2
+from mcap.data_stream import RecordBuilder
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+from mcap.well_known import MessageEncoding, SchemaEncoding
 
 from mlrecon.errors import UserError
+from mlrecon.io.mcap_recover import MAGIC, McapSource, ReadReport, RecordingWarning
 from mlrecon.runtime import messages
 
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+__all__ = [
+    "Recorder",
+    "ReadReport",
+    "RecordingWarning",
+    "file_descriptor_set",
+    "read",
+    "read_metadata",
+    "read_raw",
+]
+
+_COMPRESSION = ("zstd", "lz4", "none")
+_OP_MESSAGE = 0x05
+_MSG_RECORD = struct.Struct("<BQHIQQ")
 
 
-def _file_descriptor_set(proto_cls: Any) -> bytes:
-    """Serialized FileDescriptorSet of a message class and all files it depends on (dependencies first)."""
+def file_descriptor_set(proto_cls: Any) -> bytes:
+    """Serialized FileDescriptorSet of a message class and every file it depends on (dependencies first)."""
     fds = descriptor_pb2.FileDescriptorSet()
     seen: set[str] = set()
 
@@ -42,20 +84,64 @@ def _file_descriptor_set(proto_cls: Any) -> bytes:
     return fds.SerializeToString(deterministic=True)
 
 
+_file_descriptor_set = file_descriptor_set  # the scaffold's private name
+
+
+class _OpenChunk:
+    """Message records of the chunk being filled, with their per-channel message index."""
+
+    __slots__ = ("parts", "size", "start_ns", "end_ns", "count", "index", "opened_at")
+
+    def __init__(self) -> None:
+        self.parts: list[bytes] = []
+        self.size = 0
+        self.start_ns = 0
+        self.end_ns = 0
+        self.count = 0
+        self.index: dict[int, list[tuple[int, int]]] = {}
+        self.opened_at = 0.0
+
+    def add(self, channel_id: int, seq: int, log_time: int, data: bytes) -> None:
+        if self.count == 0:
+            self.start_ns = self.end_ns = log_time
+            self.opened_at = time.monotonic()
+        else:
+            self.start_ns = min(self.start_ns, log_time)
+            self.end_ns = max(self.end_ns, log_time)
+        self.index.setdefault(channel_id, []).append((log_time, self.size))
+        head = _MSG_RECORD.pack(_OP_MESSAGE, 22 + len(data), channel_id, seq & 0xFFFFFFFF, log_time, log_time)
+        self.parts.append(head)
+        self.parts.append(data)
+        self.size += len(head) + len(data)
+        self.count += 1
+
+
 class Recorder:
     """Write typed payloads to an MCAP file.
 
     Parameters
     ----------
     path : path or binary file
-        Output file.
+        Output file (created or truncated) or an open binary stream.
     compression : {"zstd", "lz4", "none"}
     chunk_size : int
-        Target chunk size in bytes; a chunk also closes after ``flush_interval_s`` of wall time.
-    flush_interval_s : float
-        Upper bound on the wall time a written message can stay only in memory.
+        A chunk closes once it holds this many uncompressed bytes.
+    flush_interval_s : float or None
+        Upper bound on the wall time a written message stays only in memory; a background timer closes an
+        older open chunk. ``None`` disables wall-clock flushing (then the bytes depend only on the writes).
+    chunk_span_s : float or None
+        A chunk also closes when a message's log time is this far past the chunk's first one, so replays at
+        any speed cut identical chunks.
     profile : str
         MCAP profile string written in the header.
+    level : int
+        zstd compression level (1 is fast enough for 640x480 RGB-D at 30 Hz on one core).
+    fsync : bool
+        Also ``os.fsync`` after each chunk (survives an OS crash, costs a disk round trip per chunk).
+
+    Notes
+    -----
+    Thread-safe: every method takes one lock, which the flush timer also takes.
     """
 
     def __init__(
@@ -64,78 +150,294 @@ class Recorder:
         *,
         compression: str = "zstd",
         chunk_size: int = 4 * 1024 * 1024,
-        flush_interval_s: float = 1.0,
+        flush_interval_s: float | None = 1.0,
+        chunk_span_s: float | None = 1.0,
         profile: str = "",
+        level: int = 1,
+        fsync: bool = False,
     ) -> None:
         if compression not in _COMPRESSION:
             raise UserError(f"compression {compression!r} is not one of {', '.join(_COMPRESSION)}")
         self._own = not hasattr(path, "write")
-        self._stream: IO[bytes] = open(path, "wb") if self._own else path  # type: ignore[arg-type,assignment]
-        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression])
-        self._writer.start(profile=profile, library="mlrecon")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, tuple[int, str]] = {}
-        self._seq: dict[str, int] = {}
+        if self._own:
+            target = Path(path)  # type: ignore[arg-type]
+            if not target.parent.is_dir():
+                raise UserError(f"{target}: folder {target.parent} does not exist")
+            self.path: Path | None = target
+            self._stream: IO[bytes] = open(target, "wb")  # noqa: SIM115 (closed in close())
+        else:
+            self.path = None
+            self._stream = path  # type: ignore[assignment]
+        self._compression = compression
+        self._zstd = zstandard.ZstdCompressor(level=level) if compression == "zstd" else None
+        self._chunk_size = int(chunk_size)
+        self._span_ns = None if chunk_span_s is None else int(chunk_span_s * 1e9)
         self._flush_interval = flush_interval_s
-        self._last_flush = time.monotonic()
+        self._fsync = fsync
+        self._lock = threading.RLock()
+        self._pos = 0  # bytes written so far (offsets for the indexes)
+        self._schemas: dict[str, int] = {}
+        self._schema_records: list[Schema] = []
+        self._channels: dict[str, tuple[int, str]] = {}
+        self._channel_records: list[Channel] = []
+        self._seq: dict[str, int] = {}
+        self._counts: dict[int, int] = {}
+        self._chunk = _OpenChunk()
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._message_count = 0
+        self._start_ns: int | None = None
+        self._end_ns = 0
         self._closed = False
-
-    def channel_id(self, topic: str, schema_name: str) -> int:
-        """Register ``topic`` with ``schema_name`` (idempotent); a topic keeps one schema for good."""
-        if topic in self._channels:
-            cid, existing = self._channels[topic]
-            if existing != schema_name:
-                raise ValueError(f"channel {topic} carries {existing}, cannot write {schema_name}")
-            return cid
-        if schema_name not in self._schemas:
-            codec = messages.BY_SCHEMA[schema_name]
-            self._schemas[schema_name] = self._writer.register_schema(
-                name=schema_name, encoding=SchemaEncoding.Protobuf, data=_file_descriptor_set(codec.proto)
+        self._emit(MAGIC)
+        rb = RecordBuilder()
+        Header(profile=profile, library="mlrecon").write(rb)
+        self._emit(rb.end())
+        self._stream.flush()
+        self._stop = threading.Event()
+        self._timer: threading.Thread | None = None
+        if flush_interval_s is not None and flush_interval_s > 0:
+            self._timer = threading.Thread(
+                target=_flush_loop,
+                args=(weakref.ref(self), self._stop, flush_interval_s),
+                name="mcap-flush",
+                daemon=True,
             )
-        cid = self._writer.register_channel(
-            topic=topic, message_encoding=MessageEncoding.Protobuf, schema_id=self._schemas[schema_name]
-        )
-        self._channels[topic] = (cid, schema_name)
-        self._seq[topic] = 0
-        return cid
+            self._timer.start()
+
+    # -----------------------------------------------------------------------------------------------------
+    def _emit(self, data: bytes) -> None:
+        self._stream.write(data)
+        self._pos += len(data)
+
+    def _tick(self) -> bool:
+        """Close the open chunk if it is older than the flush interval; False once closed."""
+        with self._lock:
+            if self._closed:
+                return False
+            c = self._chunk
+            if (
+                c.count
+                and self._flush_interval is not None
+                and time.monotonic() - c.opened_at >= self._flush_interval
+            ):
+                self._finish_chunk()
+                self._push()
+            return True
+
+    def _push(self) -> None:
+        self._stream.flush()
+        if self._fsync and hasattr(self._stream, "fileno"):
+            os.fsync(self._stream.fileno())
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError("this Recorder is closed")
+
+    def channel_id(self, topic: str, schema_name: str, schema_data: bytes | None = None) -> int:
+        """Register ``topic`` with ``schema_name`` (idempotent); a topic keeps one schema for good.
+
+        ``schema_data`` (a serialized FileDescriptorSet) is needed only for schemas that
+        :mod:`mlrecon.runtime.messages` does not know, such as a foreign recording's on pass-through.
+        """
+        with self._lock:
+            self._check_open()
+            if topic in self._channels:
+                cid, existing = self._channels[topic]
+                if existing != schema_name:
+                    raise ValueError(f"channel {topic} carries {existing}, cannot write {schema_name}")
+                return cid
+            if schema_name not in self._schemas:
+                if schema_data is None:
+                    codec = messages.BY_SCHEMA.get(schema_name)
+                    if codec is None:
+                        raise ValueError(f"schema {schema_name!r} is unknown and no schema data was given")
+                    schema_data = file_descriptor_set(codec.proto)
+                sid = len(self._schema_records) + 1
+                schema = Schema(id=sid, name=schema_name, encoding=SchemaEncoding.Protobuf, data=schema_data)
+                self._schema_records.append(schema)
+                self._schemas[schema_name] = sid
+                rb = RecordBuilder()
+                schema.write(rb)
+                self._emit(rb.end())
+            cid = len(self._channel_records) + 1
+            channel = Channel(
+                id=cid,
+                topic=topic,
+                message_encoding=MessageEncoding.Protobuf,
+                schema_id=self._schemas[schema_name],
+                metadata={},
+            )
+            self._channel_records.append(channel)
+            rb = RecordBuilder()
+            channel.write(rb)
+            self._emit(rb.end())
+            self._channels[topic] = (cid, schema_name)
+            self._seq[topic] = 0
+            self._counts[cid] = 0
+            return cid
 
     def write(self, topic: str, log_time_ns: int, payload: Any) -> None:
-        """Encode and write one payload on ``topic`` at ``log_time_ns``."""
+        """Encode and write one payload on ``topic`` at ``log_time_ns`` (nanoseconds)."""
         schema_name, data, _ = messages.encode(payload, log_time_ns)
         self.write_encoded(topic, log_time_ns, schema_name, data)
 
     def write_encoded(self, topic: str, log_time_ns: int, schema_name: str, data: bytes) -> None:
         """Write already-encoded bytes (the pass-through path of replay)."""
-        cid = self.channel_id(topic, schema_name)
-        seq = self._seq[topic]
-        self._seq[topic] = seq + 1
-        # publish_time = log_time keeps files byte-identical across runs (wall time would not be).
-        self._writer.add_message(
-            channel_id=cid, log_time=int(log_time_ns), data=data, publish_time=int(log_time_ns), sequence=seq
+        t = int(log_time_ns)
+        if not 0 <= t < 1 << 64:
+            raise ValueError(f"log time {t} ns on {topic} is outside the unsigned 64-bit range")
+        with self._lock:
+            cid = self.channel_id(topic, schema_name)
+            c = self._chunk
+            if (
+                c.count
+                and self._span_ns is not None
+                and (t - c.start_ns >= self._span_ns or c.end_ns - t >= self._span_ns)
+            ):
+                self._finish_chunk()
+                self._push()
+                c = self._chunk
+            seq = self._seq[topic]
+            self._seq[topic] = seq + 1
+            c.add(cid, seq, t, bytes(data))
+            self._counts[cid] += 1
+            self._message_count += 1
+            self._start_ns = t if self._start_ns is None else min(self._start_ns, t)
+            self._end_ns = max(self._end_ns, t)
+            if c.size >= self._chunk_size:
+                self._finish_chunk()
+                self._push()
+            elif self._flush_interval is not None and time.monotonic() - c.opened_at >= self._flush_interval:
+                self._finish_chunk()
+                self._push()
+
+    def _finish_chunk(self) -> None:
+        c = self._chunk
+        if c.count == 0:
+            return
+        records = b"".join(c.parts)
+        if self._compression == "zstd":
+            assert self._zstd is not None
+            comp_name, payload = "zstd", self._zstd.compress(records)
+        elif self._compression == "lz4":
+            comp_name, payload = "lz4", lz4.frame.compress(records)
+        else:
+            comp_name, payload = "", records
+        chunk = Chunk(
+            compression=comp_name,
+            data=payload,
+            message_start_time=c.start_ns,
+            message_end_time=c.end_ns,
+            uncompressed_crc=zlib.crc32(records),
+            uncompressed_size=len(records),
         )
-        now = time.monotonic()
-        if now - self._last_flush >= self._flush_interval:
-            self.flush()
-            self._last_flush = now
+        rb = RecordBuilder()
+        chunk.write(rb)
+        chunk_bytes = rb.end()
+        chunk_offset = self._pos
+        self._emit(chunk_bytes)
+        index_start = self._pos
+        offsets: dict[int, int] = {}
+        rb = RecordBuilder()
+        for cid in sorted(c.index):
+            offsets[cid] = index_start + rb.count
+            MessageIndex(channel_id=cid, records=c.index[cid]).write(rb)
+        index_bytes = rb.end()
+        self._emit(index_bytes)
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=c.start_ns,
+                message_end_time=c.end_ns,
+                chunk_start_offset=chunk_offset,
+                chunk_length=len(chunk_bytes),
+                message_index_offsets=offsets,
+                message_index_length=len(index_bytes),
+                compression=comp_name,
+                compressed_size=len(payload),
+                uncompressed_size=len(records),
+            )
+        )
+        self._chunk = _OpenChunk()
 
     def flush(self) -> None:
-        """Close the open chunk and push it to disk (what a crash after this point cannot lose)."""
-        finalize = getattr(self._writer, "_Writer__finalize_chunk", None)
-        if finalize is not None:
-            finalize()
-        self._stream.flush()
+        """Close the open chunk and push it to the OS (what a crash after this point cannot lose)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._finish_chunk()
+            self._push()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+        """Write a metadata record (string keys and values) now, outside any chunk."""
+        with self._lock:
+            self._check_open()
+            rb = RecordBuilder()
+            Metadata(name=name, metadata={str(k): str(v) for k, v in data.items()}).write(rb)
+            raw = rb.end()
+            self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(raw), name=name))
+            self._emit(raw)
 
     def close(self) -> None:
-        """Write the summary and close the file (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
-        self._writer.finish()
-        if self._own:
-            self._stream.close()
+        """Write the last chunk, the summary (schemas, channels, statistics, indexes) and the footer."""
+        with self._lock:
+            if self._closed:
+                return
+            self._finish_chunk()
+            self._closed = True
+            self._stop.set()
+            rb = RecordBuilder()
+            DataEnd(data_section_crc=0).write(rb)
+            self._emit(rb.end())
+            summary_start = self._pos
+            srb = RecordBuilder()
+            groups: list[tuple[int, int, int]] = []
+
+            def group(opcode: int, records: Iterable[Any]) -> None:
+                start = srb.count
+                for r in records:
+                    r.write(srb)
+                groups.append((opcode, summary_start + start, srb.count - start))
+
+            group(0x03, self._schema_records)
+            group(0x04, self._channel_records)
+            stats = Statistics(
+                message_count=self._message_count,
+                schema_count=len(self._schema_records),
+                channel_count=len(self._channel_records),
+                attachment_count=0,
+                metadata_count=len(self._metadata_indexes),
+                chunk_count=len(self._chunk_indexes),
+                message_start_time=self._start_ns or 0,
+                message_end_time=self._end_ns,
+                channel_message_counts=dict(self._counts),
+            )
+            group(0x0B, [stats])
+            group(0x08, self._chunk_indexes)
+            group(0x0D, self._metadata_indexes)
+            offsets_start = summary_start + srb.count
+            for opcode, start, length in groups:
+                SummaryOffset(group_opcode=opcode, group_start=start, group_length=length).write(srb)
+            summary = srb.end()
+            crc = zlib.crc32(
+                struct.pack("<BQQQ", 0x02, 20, summary_start, offsets_start), zlib.crc32(summary)
+            )
+            self._emit(summary)
+            frb = RecordBuilder()
+            Footer(summary_start=summary_start, summary_offset_start=offsets_start, summary_crc=crc).write(
+                frb
+            )
+            self._emit(frb.end())
+            self._emit(MAGIC)
+            self._push()
+            if self._own:
+                self._stream.close()
+        if self._timer is not None and self._timer is not threading.current_thread():
+            self._timer.join(timeout=1.0)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
 
     def __enter__(self) -> Recorder:
         return self
@@ -143,40 +445,99 @@ class Recorder:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def __del__(self) -> None:
+        # A Recorder dropped without close() still leaves a complete file.
+        try:
+            if not self._closed:
+                self.close()
+        except Exception:
+            pass
+
+
+def _flush_loop(ref: weakref.ref[Recorder], stop: threading.Event, interval: float) -> None:
+    """Body of the flush timer; holds the Recorder only weakly so a dropped Recorder can be collected."""
+    tick = max(0.01, interval / 4)
+    while not stop.wait(tick):
+        rec = ref()
+        if rec is None or not rec._tick():
+            return
+        del rec
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------------------
+
+
+def open_recording(path: str | Path, *, validate_crcs: bool = True) -> McapSource:
+    """Open a recording for streaming reads; :attr:`McapSource.report` tells what was found or skipped."""
+    return McapSource(path, validate_crcs=validate_crcs)
+
 
 def read_raw(
-    path: str | Path,
+    path: str | Path | McapSource,
     topics: Iterable[str] | None = None,
     start_ns: int | None = None,
     end_ns: int | None = None,
 ) -> Iterator[tuple[str, str, int, bytes]]:
-    """Stream (topic, schema name, log_time_ns, bytes) in log-time order."""
-    path = Path(path)
-    if not path.is_file():
-        raise UserError(f"{path}: no such recording")
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        for schema, channel, msg in reader.iter_messages(
-            topics=list(topics) if topics is not None else None,
-            start_time=start_ns,
-            end_time=end_ns,
-            log_time_order=True,
-        ):
-            yield channel.topic, (schema.name if schema else ""), msg.log_time, msg.data
+    """Stream (topic, schema name, log_time_ns, bytes) in log-time order (ties keep file order).
+
+    Parameters
+    ----------
+    path : path or McapSource
+        The recording (or an already opened source, whose report then collects what was skipped).
+    topics : iterable of str, optional
+        Only these channels.
+    start_ns, end_ns : int, optional
+        Half-open log-time window ``[start_ns, end_ns)``, nanoseconds.
+    """
+    src = path if isinstance(path, McapSource) else McapSource(path)
+    for ch, t, data in src.messages(topics, start_ns, end_ns):
+        yield ch.topic, ch.schema_name, t, data
+    _warn_skipped(src)
+
+
+def _warn_skipped(src: McapSource) -> None:
+    r = src.report
+    if r.summary and (r.bad_chunks or r.skipped_records):
+        lost = "an unknown number of" if r.skipped_messages < 0 else str(r.skipped_messages)
+        r.warn(
+            f"{src.path}: {r.bad_chunks} damaged chunks ({lost} messages) and {r.skipped_records} "
+            "damaged records were skipped"
+        )
 
 
 def read(
-    path: str | Path,
+    path: str | Path | McapSource,
     topics: Iterable[str] | None = None,
     start_ns: int | None = None,
     end_ns: int | None = None,
+    *,
+    strict: bool = False,
 ) -> Iterator[tuple[str, int, Any]]:
-    """Stream decoded (topic, log_time_ns, payload) in log-time order; unknown schemas raise DecodeError."""
-    for topic, schema, t, data in read_raw(path, topics, start_ns, end_ns):
-        yield topic, t, messages.decode(schema, data)
+    """Stream decoded (topic, log_time_ns, payload) in log-time order.
+
+    A message that does not decode (:class:`messages.DecodeError`: bad bytes or an unknown schema) is
+    counted in the source's report and skipped, with one :class:`RecordingWarning` at the end; with
+    ``strict=True`` it raises a :class:`UserError` naming the file, channel and log time instead.
+    """
+    src = path if isinstance(path, McapSource) else McapSource(path)
+    bad: dict[str, tuple[int, str]] = {}
+    for topic, schema, t, data in read_raw(src, topics, start_ns, end_ns):
+        try:
+            payload = messages.decode(schema, data)
+        except messages.DecodeError as e:
+            if strict:
+                raise UserError(f"{src.path}: message on {topic} at log time {t} ns: {e}") from None
+            n, first = bad.get(topic, (0, str(e)))
+            bad[topic] = (n + 1, first)
+            src.report.decode_errors += 1
+            continue
+        yield topic, t, payload
+    for topic, (n, first) in bad.items():
+        src.report.warn(f"{src.path}: {n} messages on {topic} did not decode and were skipped ({first})")
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     """All metadata records of a recording, by name."""
-    with open(path, "rb") as f:
-        return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    return McapSource(path).read_metadata()
