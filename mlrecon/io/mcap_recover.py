@@ -290,6 +290,7 @@ class McapSource:
         self.profile = ""
         self.library = ""
         self._last_time: dict[int, int] = {}
+        self.chunks_opened = 0
         with open(self.path, "rb") as f:
             head = f.read(len(MAGIC))
             if self.size == 0:
@@ -719,6 +720,7 @@ class McapSource:
                 t, order, index, cid, data = heapq.heappop(heap)
                 if index < 0:
                     ref = self.chunks[order]
+                    self.chunks_opened += 1
                     if wanted is not None and channel_ids is not None:
                         channel_ids |= {c for c, ch in self._channels.items() if ch[2] in wanted}
                     for item in self._chunk_messages(f, ref, channel_ids, start_ns, end_ns):
