@@ -1,0 +1,98 @@
+"""``detect.divergence``: the paper's divergence detector between segmentation and tracking."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+from mlrecon.render.mesh import bounding_box_dims
+from mlrecon.render.rasterizer import render
+from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
+from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, register_stage
+from mlrecon.track.divergence import (
+    check,
+    divergence_threshold,
+    tracked_centroid_bbox,
+    tracked_centroid_visible,
+    visual_centroid,
+)
+from mlrecon.track.probe_model import TimeBuffer, probe_mesh_from_context
+
+
+@register_stage("detect.divergence")
+class DivergenceDetector(Stage):
+    """Compare the visual centroid of the probe (mask + depth in [d_min, d_max], back-projected) with the
+    tracked centroid (the probe mesh at the tracked pose of the same frame); divergence when their distance
+    exceeds (||d_M|| / 2) * eta + delta_0. Runs at the mask's cadence (about 3 Hz) and publishes every check.
+    A tracker without a pose while the probe is visible counts as diverged (it needs a (re)initialisation);
+    a probe that is not visible gives an invalid, non-diverged check."""
+
+    inputs = {
+        "mask": InputPort(Image, "probe mask (mono8, non-zero = probe)", cadence_hz=3.0),
+        "depth": InputPort(Image, "depth (32FC1, metres)"),
+        "calibration": InputPort(CameraInfo, "camera intrinsics"),
+        "pose": InputPort(Pose, "tracked pose T_C_P at the frame times (the tracker's raw output)"),
+    }
+    outputs = {"divergence": OutputPort(DivergenceCheck, "every check: centroids, distance, threshold, verdict")}
+    params = {
+        "d_min": Param(float, 0.1, "nearest valid depth, metres", min=0.0),
+        "d_max": Param(float, 2.0, "farthest valid depth, metres", min=0.0),
+        "eta": Param(float, 0.8, "threshold factor on the half bounding-box diagonal", min=0.0),
+        "delta_0": Param(float, 0.030, "threshold offset, metres", min=0.0),
+        "min_pixels": Param(int, 50, "fewest valid mask pixels for the probe to count as visible", min=1),
+        "tracked_centroid": Param(str, "visible", "visible: mean of the rendered visible surface (matches "
+                                  "c_vis); bbox: bounding-box centre", choices=("visible", "bbox")),
+    }
+
+    def setup(self) -> None:
+        self.mesh = probe_mesh_from_context(self.context)
+        self.threshold = divergence_threshold(
+            bounding_box_dims(self.mesh), float(self.params["eta"]), float(self.params["delta_0"])
+        )
+        self.K: np.ndarray | None = None
+        self.size = (0, 0)
+        self.masks = TimeBuffer(8)
+        self.depths = TimeBuffer(16)
+        self.poses = TimeBuffer(64)
+        self.done: set[int] = set()
+
+    def _centroid_tracked(self, pose: Pose) -> np.ndarray | None:
+        if not pose.valid:
+            return None
+        T = np.asarray(pose.T, float)
+        if self.params["tracked_centroid"] == "visible" and self.K is not None:
+            r = render(self.mesh, T, self.K, self.size[0], self.size[1])
+            c = tracked_centroid_visible(r.depth, self.K, self.params["d_min"], self.params["d_max"],
+                                         int(self.params["min_pixels"]))
+            if c is not None:
+                return c
+        return tracked_centroid_bbox(T, self.mesh.vertices)
+
+    def _try(self, t: int) -> list[Out]:
+        if t in self.done or self.K is None:
+            return []
+        m, d, p = self.masks.get(t), self.depths.get(t), self.poses.get(t)
+        if m is None or d is None or p is None:
+            return []
+        assert isinstance(m, Image) and isinstance(d, Image) and isinstance(p, Pose)
+        self.done.add(t)
+        if len(self.done) > 64:
+            self.done = set(sorted(self.done)[-32:])
+        c_vis, _ = visual_centroid(m.data, d.data, self.K, self.params["d_min"], self.params["d_max"],
+                                   int(self.params["min_pixels"]))
+        v = check(c_vis, self._centroid_tracked(p), self.threshold)
+        msg = DivergenceCheck(v.visual, v.tracked, v.distance_m, v.threshold_m, v.diverged, v.valid, v.reason)
+        return [Out("divergence", t, msg)]
+
+    def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
+        t = log_time_ns
+        if port == "calibration":
+            self.K = np.asarray(payload.K, float)
+            self.size = (int(payload.width), int(payload.height))
+            return []
+        {"mask": self.masks, "depth": self.depths, "pose": self.poses}[port].put(t, payload)
+        if port == "mask" or t in self.masks.items:
+            return self._try(t)
+        return []

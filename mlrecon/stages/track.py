@@ -1,0 +1,216 @@
+"""Probe trackers: ``track.icg`` (default, CPU) and ``track.foundationpose`` (ONNX, user-supplied weights).
+
+Both follow the same protocol with the divergence detector and the re-initialiser:
+
+* every RGB-D frame gives a pose at the frame's log time on ``raw`` immediately (the detector reads it);
+* the same poses are *held back* and released on ``tracked`` when the next divergence verdict covering
+  them arrives (latency at most one check interval, about 0.33 s at 3 Hz): released as they are after a
+  consistent check, released as missing after a divergence ("poses between the previous check and the
+  divergence are marked missing", paper.md); the pose at the divergence itself is released once the
+  re-initialised pose fed back from ``reinit.global`` arrives (that pose, or missing if the search failed);
+* a pose older than ``max_hold_s`` is released as it is (so a graph without a detector still flows), and
+  everything still held is released at the end of the stream.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
+from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, StageConfigError, register_stage
+from mlrecon.track.icg import ICGConfig, ICGTracker
+from mlrecon.track.probe_model import TimeBuffer, probe_mesh_from_context
+from mlrecon.track.view_model import cached_view_model
+
+
+class HeldPoses:
+    """Poses held back until a divergence verdict covers them (see the module docstring)."""
+
+    def __init__(self, max_hold_ns: int) -> None:
+        self.max_hold_ns = max_hold_ns
+        self.pending: list[tuple[int, Pose]] = []
+        self.awaiting_reinit: int | None = None
+
+    def add(self, t: int, pose: Pose) -> list[Out]:
+        self.pending.append((t, pose))
+        # release what is too old (no verdict came)
+        if self.awaiting_reinit is None:
+            return self._release(lambda ti: ti <= t - self.max_hold_ns, None)
+        return []
+
+    def _release(self, cond: Any, as_missing: Any) -> list[Out]:
+        out, keep = [], []
+        for ti, p in self.pending:
+            if cond(ti):
+                out.append(Out("tracked", ti, Pose.missing(p.frame_id) if as_missing and as_missing(ti) else p))
+            else:
+                keep.append((ti, p))
+        self.pending = keep
+        return out
+
+    def verdict(self, t: int, diverged: bool) -> list[Out]:
+        """A check at ``t``: release t' < t as missing (diverged) or t' <= t as they are (consistent)."""
+        if diverged:
+            self.awaiting_reinit = t
+            return self._release(lambda ti: ti < t, lambda ti: True)
+        return self._release(lambda ti: ti <= t, None)
+
+    def reinit(self, t: int, pose: Pose) -> list[Out]:
+        """The re-initialised pose for the divergence at ``t`` replaces the held pose at ``t``."""
+        self.pending = [(ti, pose if ti == t else p) for ti, p in self.pending]
+        if not any(ti == t for ti, _ in self.pending):
+            self.pending.append((t, pose))
+            self.pending.sort(key=lambda x: x[0])
+        self.awaiting_reinit = None
+        return self._release(lambda ti: ti <= t, None)
+
+    def flush(self) -> list[Out]:
+        return self._release(lambda ti: True, None)
+
+
+class TrackerStage(Stage):
+    """Shared frame pairing and the hold/verdict/reinit protocol of the trackers."""
+
+    inputs = {
+        "color": InputPort(Image, "RGB frames (rgb8)"),
+        "depth": InputPort(Image, "depth frames (32FC1, metres), same log times as color"),
+        "calibration": InputPort(CameraInfo, "camera intrinsics"),
+        "reinit": InputPort(Pose, "re-initialised pose T_C_P from reinit.global", optional=True, feedback=True),
+        "divergence": InputPort(DivergenceCheck, "divergence verdicts", optional=True, feedback=True),
+    }
+    outputs = {
+        "tracked": OutputPort(Pose, "T_C_P per frame, held until the covering divergence verdict"),
+        "raw": OutputPort(Pose, "T_C_P per frame, immediately (for the divergence detector)"),
+    }
+    common_params = {
+        "hold_for_checks": Param(bool, True, "hold poses until the divergence verdict covering them"),
+        "max_hold_s": Param(float, 1.0, "release a held pose after this long without a verdict, s", min=0.0),
+    }
+
+    def setup(self) -> None:
+        self.K: np.ndarray | None = None
+        self.size: tuple[int, int] | None = None
+        self.colors = TimeBuffer(8)
+        self.depths = TimeBuffer(8)
+        self.held = HeldPoses(int(self.params["max_hold_s"] * 1e9))
+        self.last_frame_t: int | None = None
+
+    # subclasses implement these three
+    def track_frame(self, t: int, color: np.ndarray, depth: np.ndarray) -> Pose:
+        raise StageConfigError(f"{type(self).__name__} does not implement track_frame")
+
+    def reset_to(self, T: np.ndarray, color: np.ndarray | None, depth: np.ndarray | None) -> None:
+        pass
+
+    def stop_tracking(self) -> None:
+        pass
+
+    def _frame(self, t: int) -> list[Out]:
+        c, d = self.colors.get(t), self.depths.get(t)
+        if c is None or d is None or self.K is None:
+            return []
+        if self.last_frame_t is not None and t <= self.last_frame_t:
+            return []
+        self.last_frame_t = t
+        assert isinstance(c, Image) and isinstance(d, Image)
+        pose = self.track_frame(t, c.data, d.data)
+        out = [Out("raw", t, pose)]
+        if self.params["hold_for_checks"]:
+            out += self.held.add(t, pose)
+        else:
+            out.append(Out("tracked", t, pose))
+        return out
+
+    def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
+        t = log_time_ns
+        if port == "calibration":
+            self.K = np.asarray(payload.K, float)
+            self.size = (int(payload.width), int(payload.height))
+            return []
+        if port == "color":
+            self.colors.put(t, payload)
+            return self._frame(t)
+        if port == "depth":
+            self.depths.put(t, payload)
+            return self._frame(t)
+        if port == "divergence":
+            if payload.diverged:
+                self.stop_tracking()
+            return self.held.verdict(t, bool(payload.diverged)) if self.params["hold_for_checks"] else []
+        if port == "reinit":
+            if payload.valid:
+                c, d = self.colors.get(t), self.depths.get(t)
+                self.reset_to(
+                    np.asarray(payload.T, float),
+                    c.data if isinstance(c, Image) else None,
+                    d.data if isinstance(d, Image) else None,
+                )
+            return self.held.reinit(t, payload) if self.params["hold_for_checks"] else []
+        return []
+
+    def finish(self) -> Iterable[Out]:
+        return self.held.flush()
+
+
+@register_stage("track.icg")
+class ICGTrackStage(TrackerStage):
+    """Track the probe frame to frame with an ICG-style CPU tracker (sparse view models of the probe mesh,
+    point-to-plane depth term, colour-histogram region term, damped Gauss-Newton on SE(3)). It starts and
+    restarts from poses fed back by ``reinit.global``; see :mod:`mlrecon.stages.track` for the protocol."""
+
+    params = {
+        **TrackerStage.common_params,
+        "n_views": Param(int, 500, "view-model viewpoints on the sphere", min=20),
+        "n_points": Param(int, 200, "surface and contour points per view", min=20),
+        "n_passes": Param(int, 4, "correspondence passes per frame", min=1),
+        "n_iterations": Param(int, 2, "Gauss-Newton iterations per pass", min=1),
+        "use_region": Param(bool, True, "use the colour region term beside the depth term"),
+        "depth_sigma_m": Param(float, 0.002, "depth measurement noise, metres", min=1e-5),
+        "occlusion_m": Param(float, 0.01, "measurement this far in front of the model = occluder, m", min=0.0),
+        "min_valid_fraction": Param(float, 0.3, "fraction of model points with depth support to stay valid",
+                                    min=0.0, max=1.0),
+    }
+
+    def setup(self) -> None:
+        super().setup()
+        mesh = probe_mesh_from_context(self.context)
+        n = int(self.params["n_points"])
+        self.vm = cached_view_model(
+            mesh, self.context.cache_dir, n_views=int(self.params["n_views"]), n_surface=n, n_contour=n
+        )
+        self.cfg = ICGConfig(
+            n_passes=int(self.params["n_passes"]),
+            n_iterations=int(self.params["n_iterations"]),
+            use_region=bool(self.params["use_region"]),
+            depth_sigma_m=float(self.params["depth_sigma_m"]),
+            occlusion_m=float(self.params["occlusion_m"]),
+            min_valid_fraction=float(self.params["min_valid_fraction"]),
+        )
+        self.tracker: ICGTracker | None = None
+
+    def _ensure(self) -> ICGTracker:
+        assert self.K is not None
+        if self.tracker is None or not np.array_equal(self.tracker.K, self.K):
+            T = self.tracker.T if self.tracker is not None else None
+            self.tracker = ICGTracker(self.vm, self.K, self.cfg)
+            self.tracker.T = T
+        return self.tracker
+
+    def track_frame(self, t: int, color: np.ndarray, depth: np.ndarray) -> Pose:
+        tr = self._ensure()
+        if not tr.tracking:
+            return Pose.missing()
+        res = tr.track(color, depth)
+        return Pose(res.T) if res.valid else Pose.missing()
+
+    def reset_to(self, T: np.ndarray, color: np.ndarray | None, depth: np.ndarray | None) -> None:
+        if self.K is None:
+            return
+        self._ensure().reset(T, color)
+
+    def stop_tracking(self) -> None:
+        if self.tracker is not None:
+            self.tracker.lose()

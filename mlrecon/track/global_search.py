@@ -1,0 +1,253 @@
+"""Global pose search from a mask and an RGB-D frame (first pose and re-initialisation).
+
+1. Hypotheses: every view of the sparse view model (directions on a sphere) times ``n_inplane`` rotations
+   about the viewing ray. Each rotation puts the model so that the camera sees it from that view; the
+   translation makes the view's visible-surface centroid coincide with the centroid of the masked depth
+   (``t = c_cloud - R c_view``).
+2. Coarse score of all hypotheses at once from the sparse points: the view's surface points must land in
+   the mask on a measured depth that agrees (truncated absolute depth error), its contour points on the
+   mask's boundary (truncated distance transform).
+3. The best ``n_candidates`` get a quick depth-only ICG refinement and are re-scored the same way; the
+   best ``n_refine`` of those are refined fully (depth and region terms) and scored by rendering the
+   mesh: mask IoU with the segmentation times the truncated depth agreement in their overlap.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy import ndimage
+
+from mlrecon.geometry.transforms import make_T, so3_exp
+from mlrecon.render.mesh import Mesh
+from mlrecon.render.rasterizer import render
+from mlrecon.track.divergence import backproject_mask
+from mlrecon.track.icg import ICGConfig, ICGTracker
+from mlrecon.track.view_model import ViewModel, view_pose
+
+
+@dataclasses.dataclass
+class SearchResult:
+    """Best pose ``T`` (4, 4) T_C_M (None if nothing fitted), its ``score`` in [0, 1], ``iou``, the depth
+    agreement ``depth_score`` and the number of hypotheses tried."""
+
+    T: np.ndarray | None
+    score: float
+    iou: float
+    depth_score: float
+    n_hypotheses: int
+
+
+def _rot_a_to_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest rotation taking unit vector ``a`` to unit vector ``b`` (3, 3)."""
+    v = np.cross(a, b)
+    s = float(np.linalg.norm(v))
+    c = float(np.dot(a, b))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        axis = np.cross(a, [1.0, 0, 0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(a, [0, 1.0, 0])
+        return so3_exp(np.pi * axis / np.linalg.norm(axis))
+    return so3_exp(v / s * np.arctan2(s, c))
+
+
+def hypotheses(vm: ViewModel, ray: np.ndarray, n_inplane: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations R_C_M of all (view, in-plane) hypotheses for an object seen along the camera ray ``ray``.
+
+    Returns
+    -------
+    R : ndarray
+        (V * n_inplane, 3, 3).
+    view : ndarray
+        (V * n_inplane,) view index of each hypothesis.
+    """
+    ray = ray / np.linalg.norm(ray)
+    A = _rot_a_to_b(np.array([0.0, 0.0, 1.0]), ray)
+    rolls = [so3_exp(ray * a) for a in np.arange(n_inplane) * (2 * np.pi / n_inplane)]
+    Rs, views = [], []
+    for i, d in enumerate(vm.directions):
+        R_v = view_pose(d, vm.center, 1.0)[:3, :3]  # virtual camera looking at the model along its z
+        for Rr in rolls:
+            Rs.append(Rr @ A @ R_v)
+            views.append(i)
+    return np.asarray(Rs), np.asarray(views)
+
+
+def coarse_scores(
+    R: np.ndarray,
+    t: np.ndarray,
+    views: np.ndarray,
+    vm: ViewModel,
+    mask: np.ndarray,
+    depth: np.ndarray,
+    dist_out: np.ndarray,
+    K: np.ndarray,
+    trunc_m: float = 0.02,
+    trunc_px: float = 20.0,
+) -> np.ndarray:
+    """Cost (lower is better) of every hypothesis from its view's sparse points.
+
+    Parameters
+    ----------
+    R, t : ndarray
+        (N, 3, 3) rotations and (N, 3) translations T_C_M.
+    views : ndarray
+        (N,) view index per hypothesis.
+    mask : ndarray
+        (H, W) bool segmentation.
+    depth : ndarray
+        (H, W) metres.
+    dist_out : ndarray
+        (H, W) distance (pixels) to the mask's boundary.
+    K : ndarray
+        (3, 3).
+
+    Returns
+    -------
+    ndarray
+        (N,) cost in [0, 2].
+    """
+    H, W = mask.shape
+    sp = vm.surface_points[views]  # (N, S, 3)
+    cp = vm.contour_points[views]
+    ps = np.einsum("nij,nsj->nsi", R, sp) + t[:, None, :]
+    pc = np.einsum("nij,nsj->nsi", R, cp) + t[:, None, :]
+
+    def proj(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        z = np.maximum(p[..., 2], 1e-3)
+        u = np.rint(K[0, 0] * p[..., 0] / z + K[0, 2]).astype(np.int64)
+        v = np.rint(K[1, 1] * p[..., 1] / z + K[1, 2]).astype(np.int64)
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (p[..., 2] > 1e-3)
+        return np.clip(u, 0, W - 1), np.clip(v, 0, H - 1), inside
+
+    u, v, ins = proj(ps)
+    zm = depth[v, u]
+    good = ins & mask[v, u] & (zm > 0)
+    err = np.where(good, np.minimum(np.abs(zm - ps[..., 2]), trunc_m) / trunc_m, 1.0)
+    uc, vc, insc = proj(pc)
+    cerr = np.where(insc, np.minimum(dist_out[vc, uc], trunc_px) / trunc_px, 1.0)
+    return np.asarray(err.mean(axis=1) + cerr.mean(axis=1))
+
+
+def render_score(
+    mesh: Mesh, T: np.ndarray, mask: np.ndarray, depth: np.ndarray, K: np.ndarray, trunc_m: float = 0.01
+) -> tuple[float, float, float]:
+    """(score, IoU, depth agreement) of pose ``T`` by rendering the mesh; score = IoU * depth agreement."""
+    H, W = mask.shape
+    r = render(mesh, T, K, W, H)
+    inter = r.mask & mask
+    union = r.mask | mask
+    iou = float(inter.sum()) / max(float(union.sum()), 1.0)
+    both = inter & (depth > 0)
+    if not np.any(both):
+        return 0.0, iou, 0.0
+    dz = np.abs(r.depth[both].astype(np.float64) - depth[both])
+    dscore = float(np.mean(1.0 - np.minimum(dz, trunc_m) / trunc_m))
+    return iou * dscore, iou, dscore
+
+
+def global_search(
+    vm: ViewModel,
+    mesh: Mesh,
+    mask: np.ndarray,
+    depth: np.ndarray,
+    color: np.ndarray | None,
+    K: np.ndarray,
+    *,
+    n_inplane: int = 8,
+    n_candidates: int = 48,
+    n_refine: int = 4,
+    refine_frames: int = 3,
+    d_min: float = 0.1,
+    d_max: float = 2.0,
+    min_pixels: int = 50,
+    view_stride: int = 1,
+) -> SearchResult:
+    """Find the object's pose from its segmentation and the depth (see the module docstring).
+
+    Parameters
+    ----------
+    vm : ViewModel
+        Sparse views of the model.
+    mesh : Mesh
+        The model (for the final rendering score).
+    mask : ndarray
+        (H, W) bool or uint8 segmentation of the object.
+    depth : ndarray
+        (H, W) metres, 0 = no data.
+    color : ndarray or None
+        (H, W, 3) uint8 (the refinement's region term uses it where given).
+    K : ndarray
+        (3, 3) intrinsics.
+    n_inplane : int
+        In-plane rotations per view.
+    n_candidates : int
+        Best coarse hypotheses given a quick depth-only refinement and re-scored.
+    n_refine : int
+        Best re-scored hypotheses fully refined and render-scored.
+    refine_frames : int
+        ICG tracking calls per refined hypothesis.
+    d_min, d_max : float
+        Valid depth window, metres.
+    min_pixels : int
+        Fewest valid masked depth pixels to attempt a search.
+    view_stride : int
+        Use every ``view_stride``-th view of the view model (coarser, faster search).
+
+    Returns
+    -------
+    SearchResult
+    """
+    m = np.asarray(mask) != 0
+    depth = np.asarray(depth, np.float64)
+    P = backproject_mask(m, depth, K, d_min, d_max, stride=2)
+    if len(P) < max(min_pixels // 4, 10):
+        return SearchResult(None, 0.0, 0.0, 0.0, 0)
+    # robust centroid: drop points far from the median depth (background leaking into the mask)
+    zmed = np.median(P[:, 2])
+    extent = float(np.linalg.norm(vm.bbox_dims))
+    P = P[np.abs(P[:, 2] - zmed) < extent]
+    c = P.mean(axis=0)
+    sub = ViewModel(
+        vm.directions[::view_stride], vm.surface_points[::view_stride], vm.surface_normals[::view_stride],
+        vm.contour_points[::view_stride], vm.contour_normals[::view_stride], vm.center, vm.bbox_dims,
+        vm.visible_centroids[::view_stride],
+    )
+    R, views = hypotheses(sub, c, n_inplane)
+    t = c[None, :] - np.einsum("nij,nj->ni", R, sub.visible_centroids[views])
+    boundary = m ^ ndimage.binary_erosion(m)
+    dist_out = ndimage.distance_transform_edt(~boundary)
+    costs = np.empty(len(R))
+    for s in range(0, len(R), 512):
+        sl = slice(s, s + 512)
+        costs[sl] = coarse_scores(R[sl], t[sl], views[sl], sub, m, depth, dist_out, K)
+    # stage 2: a quick depth-only ICG refinement of the best coarse hypotheses, then re-scored
+    depth32 = depth.astype(np.float32)
+    img = color if color is not None else np.zeros(depth.shape + (3,), np.uint8)
+    quick = ICGConfig(use_region=False, n_passes=3, min_valid_fraction=0.0, min_valid_points=0)
+    cand = np.argsort(costs, kind="stable")[:n_candidates]
+    refined = []
+    for k in cand:
+        tr = ICGTracker(vm, K, quick)
+        tr.reset(make_T(R[k], t[k]))
+        T = tr.track(img, depth32).T
+        i = vm.closest_view(T)
+        cost = coarse_scores(T[None, :3, :3], T[None, :3, 3], np.array([i]), vm, m, depth, dist_out, K)[0]
+        refined.append((float(cost), T))
+    refined.sort(key=lambda x: x[0])
+    # stage 3: full refinement and a rendered score of the best few
+    cfg = ICGConfig(use_region=color is not None, min_valid_fraction=0.0, min_valid_points=0)
+    best = SearchResult(None, 0.0, 0.0, 0.0, len(R))
+    for _, T0 in refined[:n_refine]:
+        tr = ICGTracker(vm, K, cfg)
+        tr.reset(T0, color)
+        T = T0
+        for _ in range(refine_frames):
+            T = tr.track(img, depth32).T
+        score, iou, ds = render_score(mesh, T, m, depth, K)
+        if score > best.score:
+            best = SearchResult(T, score, iou, ds, len(R))
+    return best

@@ -1,0 +1,67 @@
+"""The probe model the tracking chain works with: the mesh in the probe frame {P} and its view model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mlrecon.geometry.transforms import invert
+from mlrecon.render.mesh import Mesh, load_stl, make_linear_probe, probe_frame_from_mesh
+from mlrecon.runtime.stage import StageConfigError, StageContext
+
+
+def probe_mesh_in_P(path: str | Path | None) -> Mesh:
+    """The probe mesh in {P}, metres.
+
+    ``None`` gives the simulator's default generated probe (:func:`make_linear_probe`, already in {P}).
+    A file is read as STL in millimetres and moved into {P} with
+    :func:`mlrecon.render.mesh.probe_frame_from_mesh` (the rule the simulator uses for ``--probe-mesh``).
+    """
+    if path is None:
+        return make_linear_probe()
+    mesh = load_stl(path)
+    return mesh.transformed(invert(probe_frame_from_mesh(mesh)))
+
+
+def probe_mesh_from_context(context: StageContext) -> Mesh:
+    """The mesh named by the top-level ``probe.mesh`` setting (resolved against the graph's folder)."""
+    p = context.setting("probe.mesh")
+    if p is None:
+        return make_linear_probe()
+    path = context.resolve_path(p)
+    if not path.is_file():
+        raise StageConfigError(f"probe.mesh: {path} is not a file (expected an STL of the probe in mm)")
+    try:
+        return probe_mesh_in_P(path)
+    except Exception as e:  # a broken STL: one sentence
+        raise StageConfigError(f"probe.mesh: {path} could not be read as an STL probe mesh ({e})") from None
+
+
+class TimeBuffer:
+    """The last ``size`` payloads of one stream keyed by log time (ns), for pairing streams by time."""
+
+    def __init__(self, size: int = 16) -> None:
+        self.size = size
+        self.items: dict[int, object] = {}
+
+    def put(self, t: int, payload: object) -> None:
+        self.items[t] = payload
+        if len(self.items) > self.size:
+            for k in sorted(self.items)[: len(self.items) - self.size]:
+                del self.items[k]
+
+    def get(self, t: int) -> object | None:
+        return self.items.get(t)
+
+    def latest_at_or_before(self, t: int) -> tuple[int, object] | None:
+        ks = [k for k in self.items if k <= t]
+        if not ks:
+            return None
+        k = max(ks)
+        return k, self.items[k]
+
+
+def intrinsics(K: np.ndarray) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of a (3, 3) intrinsic matrix."""
+    return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
