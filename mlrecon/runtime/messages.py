@@ -261,7 +261,9 @@ _OWN_FIELDS: dict[str, list[tuple[str, int, bool]]] = {
 
 
 def _build_own_classes() -> dict[str, Any]:
-    fdp = descriptor_pb2.FileDescriptorProto(name="mlrecon/messages.proto", package="mlrecon", syntax="proto3")
+    fdp = descriptor_pb2.FileDescriptorProto(
+        name="mlrecon/messages.proto", package="mlrecon", syntax="proto3"
+    )
     for msg_name, fields in _OWN_FIELDS.items():
         m = fdp.message_type.add(name=msg_name)
         for number, (fname, ftype, repeated) in enumerate(fields, start=1):
@@ -321,7 +323,11 @@ def _dec_image(m: Any) -> Image:
             f"image of {m.width}x{m.height} {m.encoding} needs {step * m.height} bytes, has {len(m.data)}"
         )
     buf = np.frombuffer(m.data, dtype=np.uint8, count=step * m.height).reshape(m.height, step)[:, :row]
-    a = np.ascontiguousarray(buf).view(dtype).reshape((m.height, m.width, ch) if ch > 1 else (m.height, m.width))
+    a = (
+        np.ascontiguousarray(buf)
+        .view(dtype)
+        .reshape((m.height, m.width, ch) if ch > 1 else (m.height, m.width))
+    )
     return Image(a, m.encoding, m.frame_id)
 
 
@@ -362,12 +368,14 @@ def _enc_pose(p: Pose, t: int) -> Any:
 def _dec_pose(m: Any) -> Pose:
     o = m.pose.orientation
     q = np.array([o.x, o.y, o.z, o.w])
+    t = np.array([m.pose.position.x, m.pose.position.y, m.pose.position.z])
     n = float(np.linalg.norm(q))
-    if n < 1e-9:
+    # An all-zero quaternion marks a missing pose; a non-finite one cannot be a pose either.
+    if not (np.isfinite(n) and n >= 1e-9 and np.all(np.isfinite(t))):
         return Pose.missing(m.frame_id)
     T = np.eye(4)
     T[:3, :3] = quat_xyzw_to_matrix(q / n)
-    T[:3, 3] = (m.pose.position.x, m.pose.position.y, m.pose.position.z)
+    T[:3, 3] = t
     return Pose(T, m.frame_id, True)
 
 
@@ -385,7 +393,12 @@ def _dec_transform(m: Any) -> Transform:
     T = np.eye(4)
     r = m.rotation
     q = np.array([r.x, r.y, r.z, r.w])
-    T[:3, :3] = quat_xyzw_to_matrix(q / max(float(np.linalg.norm(q)), 1e-12))
+    t = np.array([m.translation.x, m.translation.y, m.translation.z])
+    n = float(np.linalg.norm(q))
+    if not (np.isfinite(n) and np.all(np.isfinite(t))):
+        raise DecodeError(f"frame transform {m.parent_frame_id!r} -> {m.child_frame_id!r} is not finite")
+    # An unset (all-zero) rotation is the identity, as Foxglove reads it.
+    T[:3, :3] = quat_xyzw_to_matrix(q / n) if n >= 1e-9 else np.eye(3)
     T[:3, 3] = (m.translation.x, m.translation.y, m.translation.z)
     return Transform(T, m.parent_frame_id, m.child_frame_id)
 
@@ -452,8 +465,9 @@ def _enc_volume(p: Volume, t: int) -> Any:
 
 def _dec_volume(m: Any) -> Volume:
     if m.dtype not in _VOLUME_DTYPES or len(m.size) != 3:
-        raise DecodeError(f"volume has dtype {m.dtype!r} and {len(m.size)} sizes, expected one of "
-                          f"{_VOLUME_DTYPES} and 3")
+        raise DecodeError(
+            f"volume has dtype {m.dtype!r} and {len(m.size)} sizes, expected one of {_VOLUME_DTYPES} and 3"
+        )
     nx, ny, nz = m.size
     need = nx * ny * nz * np.dtype(m.dtype).itemsize
     if len(m.data) != need:
@@ -505,8 +519,12 @@ CODECS: tuple[Codec, ...] = (
     Codec(DivergenceCheck, PbDivergenceCheck, _enc_div, _dec_div),
     Codec(Volume, PbVolume, _enc_volume, _dec_volume),
     Codec(StageStats, PbStageStats, _enc_stats, _dec_stats),
-    Codec(Scalar, PbScalar, lambda p, t: PbScalar(timestamp_ns=int(t), name=p.name, value=float(p.value)),
-          lambda m: Scalar(m.value, m.name)),
+    Codec(
+        Scalar,
+        PbScalar,
+        lambda p, t: PbScalar(timestamp_ns=int(t), name=p.name, value=float(p.value)),
+        lambda m: Scalar(m.value, m.name),
+    ),
     Codec(Text, PbText, lambda p, t: PbText(timestamp_ns=int(t), text=p.text), lambda m: Text(m.text)),
 )
 BY_PAYLOAD: dict[type, Codec] = {c.payload: c for c in CODECS}
