@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from mlrecon.errors import UserError
 from mlrecon.runtime.graph import closest
@@ -17,16 +18,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mlrecon.runtime.describe import describe_registry
-    from mlrecon.runtime.stage import registry
+    from mlrecon.runtime.stage import REGISTRY_ERRORS, registry
 
     reg = registry()
+    for err in REGISTRY_ERRORS:
+        print(f"mlrecon: warning: {err}", file=sys.stderr)
     if args.type is not None and args.type not in reg:
         raise UserError(f"no stage type {args.type!r}{closest(args.type, sorted(reg))}")
     info = describe_registry(reg)
     if args.type is not None:
         info = {args.type: info[args.type]}
     if args.json:
-        print(json.dumps({"stages": info}))
+        print(json.dumps({"stages": info, "errors": list(REGISTRY_ERRORS)}))
         return 0
     for name, d in info.items():
         print(f"{name}  ({d['class']})")

@@ -289,6 +289,8 @@ def register_stage(type_name: str) -> Callable[[type[Stage]], type[Stage]]:
 
 
 _LOADED = False
+REGISTRY_ERRORS: list[str] = []
+"""Entry points of the ``mlrecon.stages`` group that failed to load (``mlrecon stages`` shows them)."""
 
 
 def registry() -> dict[str, type[Stage]]:
@@ -306,7 +308,10 @@ def registry() -> dict[str, type[Stage]]:
         for mod in sorted(pkgutil.iter_modules(builtin.__path__), key=lambda m: m.name):
             importlib.import_module(f"mlrecon.stages.{mod.name}")
         for ep in entry_points(group="mlrecon.stages"):
-            obj = ep.load()
-            if isinstance(obj, type) and issubclass(obj, Stage) and obj.type_name not in _REGISTRY:
-                register_stage(ep.name)(obj)
+            try:
+                obj = ep.load()
+                if isinstance(obj, type) and issubclass(obj, Stage) and obj.type_name not in _REGISTRY:
+                    register_stage(ep.name)(obj)
+            except Exception as e:  # noqa: BLE001 - a broken plugin must not break every command
+                REGISTRY_ERRORS.append(f"entry point {ep.name} = {ep.value}: {type(e).__name__}: {e}")
     return dict(_REGISTRY)
