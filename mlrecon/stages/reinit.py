@@ -1,0 +1,81 @@
+"""``reinit.global``: global pose search that gives the tracker its first pose and re-seeds it."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+
+from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
+from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, register_stage
+from mlrecon.track.global_search import global_search
+from mlrecon.track.probe_model import TimeBuffer, probe_mesh_from_context
+from mlrecon.track.view_model import cached_view_model
+
+
+@register_stage("reinit.global")
+class GlobalReinit(Stage):
+    """On every diverged check (including "tracker has no pose", which gives the first pose), search the
+    probe's pose from the current mask and RGB-D frame: hypotheses over the view sphere x in-plane rotations,
+    translation from the masked depth, a short ICG refinement and a rendered mask/depth score. Emits exactly
+    one pose per diverged check at the check's log time: the best pose, or missing when its score is under
+    ``min_score``."""
+
+    inputs = {
+        "divergence": InputPort(DivergenceCheck, "divergence checks (acts on diverged ones)"),
+        "mask": InputPort(Image, "probe mask (mono8)"),
+        "color": InputPort(Image, "RGB frames (rgb8)"),
+        "depth": InputPort(Image, "depth (32FC1, metres)"),
+        "calibration": InputPort(CameraInfo, "camera intrinsics"),
+    }
+    outputs = {"pose": OutputPort(Pose, "re-initialised T_C_P (missing if the search failed)")}
+    params = {
+        "n_views": Param(int, 500, "view-model viewpoints (shared cache with track.icg)", min=20),
+        "n_points": Param(int, 200, "points per view", min=20),
+        "n_inplane": Param(int, 8, "in-plane rotations per view", min=1),
+        "n_candidates": Param(int, 48, "coarse hypotheses given a quick refinement", min=1),
+        "n_refine": Param(int, 4, "hypotheses fully refined and render-scored", min=1),
+        "min_score": Param(float, 0.5, "lowest IoU x depth-agreement score accepted", min=0.0, max=1.0),
+        "d_min": Param(float, 0.1, "nearest valid depth, metres", min=0.0),
+        "d_max": Param(float, 2.0, "farthest valid depth, metres", min=0.0),
+    }
+
+    def setup(self) -> None:
+        self.mesh = probe_mesh_from_context(self.context)
+        n = int(self.params["n_points"])
+        self.vm = cached_view_model(
+            self.mesh, self.context.cache_dir, n_views=int(self.params["n_views"]), n_surface=n, n_contour=n
+        )
+        self.K: np.ndarray | None = None
+        self.masks = TimeBuffer(8)
+        self.colors = TimeBuffer(16)
+        self.depths = TimeBuffer(16)
+        self.last_score = float("nan")
+
+    def search(self, t: int) -> Pose:
+        m, c, d = self.masks.get(t), self.colors.get(t), self.depths.get(t)
+        if self.K is None or not isinstance(m, Image) or not isinstance(d, Image):
+            return Pose.missing()
+        res = global_search(
+            self.vm, self.mesh, m.data, d.data, c.data if isinstance(c, Image) else None, self.K,
+            n_inplane=int(self.params["n_inplane"]), n_candidates=int(self.params["n_candidates"]),
+            n_refine=int(self.params["n_refine"]), d_min=float(self.params["d_min"]),
+            d_max=float(self.params["d_max"]),
+        )
+        self.last_score = res.score
+        if res.T is None or res.score < float(self.params["min_score"]):
+            return Pose.missing()
+        return Pose(res.T)
+
+    def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
+        t = log_time_ns
+        if port == "calibration":
+            self.K = np.asarray(payload.K, float)
+            return []
+        if port == "divergence":
+            if not payload.diverged:
+                return []
+            return [Out("pose", t, self.search(t))]
+        {"mask": self.masks, "color": self.colors, "depth": self.depths}[port].put(t, payload)
+        return []

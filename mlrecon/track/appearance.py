@@ -1,0 +1,217 @@
+"""Reference-conditioned probe segmentation without clicks (in the spirit of SANSA, without the network).
+
+A :class:`ReferenceAppearance` is built from K reference images of the probe with masks: a smoothed
+colour histogram of the probe in a normalised colour space (chromaticity ``r = R/S, g = G/S`` with
+``S = R+G+B``, plus a coarse brightness ``S/3``), so that shading changes between the references and the
+live view move a colour only along the coarse brightness axis. The background histogram is learnt from the
+live frames themselves (all pixels of the first frame, then the pixels away from the last mask, with a
+learning rate). A live pixel is probe when its posterior ``pi h_f / (pi h_f + (1 - pi) h_b)`` exceeds one
+half; the depth cue keeps only pixels with valid depth in range that stand above the dominant plane of the
+scene (the table) by ``min_height_m``; the mask is cleaned by an opening; the largest connected component
+is kept with the others whose centroids lie within the object's projected size of it (a probe cut in two
+by the hand).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy import ndimage
+
+CHROMA_BINS = 32
+BRIGHT_BINS = 8
+
+
+def color_features(rgb: np.ndarray) -> np.ndarray:
+    """Histogram bin of every pixel in the normalised colour space.
+
+    Parameters
+    ----------
+    rgb : ndarray
+        (..., 3) uint8.
+
+    Returns
+    -------
+    ndarray
+        (...,) int64 bin index in ``[0, CHROMA_BINS**2 * BRIGHT_BINS)``.
+    """
+    c = rgb.astype(np.int32)
+    s = c[..., 0] + c[..., 1] + c[..., 2] + 3
+    r = (c[..., 0] + 1) * CHROMA_BINS // s
+    g = (c[..., 1] + 1) * CHROMA_BINS // s
+    b = np.minimum((s - 3) * BRIGHT_BINS // 766, BRIGHT_BINS - 1)
+    return ((r * CHROMA_BINS + g) * BRIGHT_BINS + b).astype(np.int64)
+
+
+def histogram(bins: np.ndarray, smooth: float = 1.0) -> np.ndarray:
+    """Normalised, smoothed histogram (CHROMA_BINS, CHROMA_BINS, BRIGHT_BINS) of bin indices (N,)."""
+    h = np.bincount(bins.ravel(), minlength=CHROMA_BINS * CHROMA_BINS * BRIGHT_BINS).astype(np.float64)
+    h = h.reshape(CHROMA_BINS, CHROMA_BINS, BRIGHT_BINS)
+    if smooth > 0:
+        h = ndimage.gaussian_filter(h, (smooth, smooth, smooth), mode="constant")
+    h += 1e-6 * max(float(h.sum()), 1.0) / h.size
+    return h / h.sum()
+
+
+def fit_plane_ransac(
+    points: np.ndarray, rng: np.random.Generator, iters: int = 60, tol: float = 0.005
+) -> tuple[np.ndarray, float] | None:
+    """Dominant plane ``n . x = d`` of (N, 3) points (RANSAC, then least squares on the inliers).
+
+    Returns ``(n, d)`` with ``n`` a unit normal pointing towards the camera (``d < 0`` side is the camera's),
+    or None with fewer than 3 points.
+    """
+    if len(points) < 3:
+        return None
+    best_n, best_d, best_count = None, 0.0, -1
+    idx = rng.integers(0, len(points), size=(iters, 3))
+    for i0, i1, i2 in idx:
+        a, b, c = points[i0], points[i1], points[i2]
+        n = np.cross(b - a, c - a)
+        nn = float(np.linalg.norm(n))
+        if nn < 1e-12:
+            continue
+        n /= nn
+        d = float(n @ a)
+        count = int(np.sum(np.abs(points @ n - d) < tol))
+        if count > best_count:
+            best_n, best_d, best_count = n, d, count
+    if best_n is None:
+        return None
+    inl = points[np.abs(points @ best_n - best_d) < tol]
+    if len(inl) >= 3:
+        mu = inl.mean(axis=0)
+        _, _, vt = np.linalg.svd(inl - mu, full_matrices=False)
+        best_n = vt[2]
+        best_d = float(best_n @ mu)
+    if best_d > 0:  # orient the normal towards the camera (origin): n . 0 - d > 0
+        best_n, best_d = -best_n, -best_d
+    return best_n, best_d
+
+
+@dataclasses.dataclass
+class SegmentParams:
+    """Segmentation settings."""
+
+    prior: float = 0.1
+    threshold: float = 0.5
+    bg_learning_rate: float = 0.2
+    min_height_m: float = 0.008
+    d_min: float = 0.1
+    d_max: float = 2.0
+    use_depth: bool = True
+    min_area_px: int = 30
+    open_iterations: int = 1
+    object_size_m: float = 0.0
+
+
+class ReferenceAppearance:
+    """The probe's appearance learnt from reference images; segments live frames (see the module doc).
+
+    Parameters
+    ----------
+    references : list of (ndarray, ndarray)
+        K pairs of (H, W, 3) uint8 RGB reference image and (H, W) mask (non-zero = probe).
+    params : SegmentParams, optional
+    seed : int
+        Seed of the plane fit's sampling.
+    """
+
+    def __init__(
+        self, references: list[tuple[np.ndarray, np.ndarray]], params: SegmentParams | None = None,
+        seed: int = 0,
+    ) -> None:
+        if not references:
+            raise ValueError("at least one reference image with a mask is needed")
+        fg = [color_features(img[np.asarray(m) != 0]) for img, m in references]
+        allfg = np.concatenate(fg)
+        if allfg.size == 0:
+            raise ValueError("the reference masks are empty")
+        self.h_fg = histogram(allfg).ravel()
+        self.h_bg: np.ndarray | None = None
+        self.p = params or SegmentParams()
+        self.rng = np.random.default_rng(seed)
+        self.last_mask: np.ndarray | None = None
+
+    def probability(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W) float posterior of the probe per pixel (the background model must exist)."""
+        b = color_features(rgb)
+        assert self.h_bg is not None
+        f = self.p.prior * self.h_fg[b]
+        g = (1.0 - self.p.prior) * self.h_bg[b]
+        return np.asarray(f / (f + g))
+
+    def _update_background(self, rgb: np.ndarray, exclude: np.ndarray | None) -> None:
+        px = rgb if exclude is None else rgb[~exclude]
+        h = histogram(color_features(px)).ravel()
+        rate = 1.0 if self.h_bg is None else self.p.bg_learning_rate
+        self.h_bg = h if self.h_bg is None else (1 - rate) * self.h_bg + rate * h
+
+    def height_mask(self, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """(H, W) bool: valid depth in range standing above the scene's dominant plane by min_height_m."""
+        H, W = depth.shape
+        valid = (depth >= self.p.d_min) & (depth <= self.p.d_max)
+        vs, us = np.nonzero(valid[::4, ::4])
+        z = depth[::4, ::4][vs, us].astype(np.float64)
+        P = np.column_stack([(us * 4 - K[0, 2]) / K[0, 0] * z, (vs * 4 - K[1, 2]) / K[1, 1] * z, z])
+        plane = fit_plane_ransac(P, self.rng)
+        if plane is None:
+            return valid
+        n, d = plane
+        vv, uu = np.mgrid[0:H, 0:W]
+        zf = depth.astype(np.float64)
+        h = ((uu - K[0, 2]) / K[0, 0] * zf) * n[0] + ((vv - K[1, 2]) / K[1, 1] * zf) * n[1] + zf * n[2] - d
+        return valid & (h > self.p.min_height_m)
+
+    def segment(self, rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray | None) -> np.ndarray:
+        """Segment the probe in one frame.
+
+        Parameters
+        ----------
+        rgb : ndarray
+            (H, W, 3) uint8.
+        depth : ndarray or None
+            (H, W) metres (0 = no data); None skips the depth cue.
+        K : ndarray or None
+            (3, 3) intrinsics (needed for the depth cue).
+
+        Returns
+        -------
+        ndarray
+            (H, W) bool mask.
+        """
+        if self.h_bg is None:
+            self._update_background(rgb, None)
+        prob = self.probability(rgb)
+        m = prob > self.p.threshold
+        if self.p.use_depth and depth is not None and K is not None:
+            m &= self.height_mask(np.asarray(depth), K)
+        if self.p.open_iterations:
+            m = ndimage.binary_opening(m, iterations=self.p.open_iterations)
+        lab, n = ndimage.label(m)
+        if n == 0:
+            m = np.zeros_like(m)
+        else:
+            sizes = np.bincount(lab.ravel())[1:]
+            big = int(np.argmax(sizes)) + 1
+            if sizes[big - 1] < self.p.min_area_px:
+                m = np.zeros_like(m)
+            else:
+                # keep the largest component and those close enough to be the same probe (split by the
+                # hand): centroid within the object's projected size of the largest one's
+                keep = [big]
+                if K is not None and self.p.object_size_m > 0 and depth is not None:
+                    idx = np.arange(1, n + 1)
+                    cen = np.array(ndimage.center_of_mass(m, lab, idx)).reshape(-1, 2)
+                    zb = np.asarray(depth)[lab == big]
+                    zb = zb[zb > 0]
+                    z = float(np.median(zb)) if zb.size else 1.0
+                    r_px = K[0, 0] * self.p.object_size_m / max(z, 1e-3)
+                    close = np.linalg.norm(cen - cen[big - 1], axis=1) <= r_px
+                    keep = list(idx[close & (sizes >= self.p.min_area_px)])
+                m = np.isin(lab, keep)
+                m = ndimage.binary_fill_holes(m)
+        self._update_background(rgb, ndimage.binary_dilation(m, iterations=4) if m.any() else None)
+        self.last_mask = m
+        return m
