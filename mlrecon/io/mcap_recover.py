@@ -19,6 +19,7 @@ skipped is counted in :attr:`McapSource.report` and announced with :class:`Recor
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import heapq
 import io
@@ -27,7 +28,7 @@ import warnings
 import zlib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import lz4.frame
 import zstandard
@@ -289,7 +290,7 @@ class McapSource:
         self._metadata_offsets: list[int] | None = None
         self.profile = ""
         self.library = ""
-        self._last_time: dict[int, int] = {}
+        self._order = _OrderTracker(True)
         self.chunks_opened = 0
         with open(self.path, "rb") as f:
             head = f.read(len(MAGIC))
@@ -652,7 +653,7 @@ class McapSource:
                 if cid not in self._channels:
                     self.report.skipped_records += 1
                     continue
-                self._note_order(cid, t)
+                self._order.note(ref.order, cid, t)
                 if channel_ids is not None and cid not in channel_ids:
                     continue
                 if (start_ns is not None and t < start_ns) or (end_ns is not None and t >= end_ns):
@@ -672,14 +673,6 @@ class McapSource:
                     self.report.skipped_records += 1
         return out
 
-    def _note_order(self, cid: int, t: int) -> None:
-        last = self._last_time.get(cid)
-        if last is not None and t < last:
-            topic = self._channels[cid][2]
-            self.report.out_of_order[topic] = self.report.out_of_order.get(topic, 0) + 1
-        else:
-            self._last_time[cid] = t
-
     def messages(
         self,
         topics: Iterable[str] | None = None,
@@ -696,7 +689,6 @@ class McapSource:
             Half-open log-time window ``[start_ns, end_ns)`` in nanoseconds.
         """
         wanted = set(topics) if topics is not None else None
-        self._last_time = {}
         channel_ids = (
             {cid for cid, ch in self._channels.items() if ch[2] in wanted} if wanted is not None else None
         )
@@ -715,6 +707,8 @@ class McapSource:
                 continue
             heap.append((ref.start_ns, ref.order, -1, -1, b""))
         heapq.heapify(heap)
+        starts = [h[0] for h in sorted(heap, key=lambda h: h[1])]
+        self._order = _OrderTracker(all(a <= b for a, b in zip(starts, starts[1:], strict=False)))
         with open(self.path, "rb") as f:
             while heap:
                 t, order, index, cid, data = heapq.heappop(heap)
@@ -729,6 +723,10 @@ class McapSource:
                         infos = self.channels
                     continue
                 yield infos[cid], t, data
+        for cid, n in self._order.counts().items():
+            if n and cid in self._channels:
+                topic = self._channels[cid][2]
+                self.report.out_of_order[topic] = self.report.out_of_order.get(topic, 0) + n
 
     def read_metadata(self) -> dict[str, dict[str, str]]:
         """All metadata records by name (a later record of one name wins)."""
@@ -748,6 +746,44 @@ class McapSource:
                     out[name] = c.string_map()
                 except Corrupt:
                     self.report.skipped_records += 1
+        return out
+
+
+class _OrderTracker:
+    """Counts, per channel, messages whose log time is below an earlier message's in file order.
+
+    Chunks are opened in log-time order; when that is also file order (chunk start times non-decreasing,
+    the normal case) a running maximum per channel is exact. Otherwise each chunk keeps its per-channel
+    running-maximum records (a non-decreasing list) and the counts are combined in file order at the end.
+    """
+
+    def __init__(self, chunks_in_file_order: bool) -> None:
+        self.running = chunks_in_file_order
+        self._max: dict[int, int] = {}
+        self._count: dict[int, int] = {}
+        self._chunk_max: dict[tuple[int, int], int] = {}
+        self._records: dict[tuple[int, int], list[int]] = {}
+
+    def note(self, order: int, cid: int, t: int) -> None:
+        key = cid if self.running else (order, cid)
+        table: dict[Any, int] = self._max if self.running else self._chunk_max
+        last = table.get(key)
+        if last is not None and t < last:
+            self._count[cid] = self._count.get(cid, 0) + 1
+            return
+        table[key] = t
+        if not self.running:
+            self._records.setdefault((order, cid), []).append(t)
+
+    def counts(self) -> dict[int, int]:
+        out = dict(self._count)
+        if not self.running:
+            prev: dict[int, int] = {}
+            for order, cid in sorted(self._records):
+                times = self._records[(order, cid)]
+                if cid in prev:
+                    out[cid] = out.get(cid, 0) + bisect.bisect_left(times, prev[cid])
+                prev[cid] = max(prev.get(cid, times[-1]), times[-1])
         return out
 
 
