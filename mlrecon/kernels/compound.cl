@@ -1,0 +1,238 @@
+// Compounding kernels: paste posed B-mode frames into a voxel grid (bin filling / trilinear splat).
+//
+// Geometry is exact integer arithmetic: each frame's pixel-to-voxel-index matrix comes as 32.32 fixed point
+// (long), columns u-step, v-step, offset (+1/2 already added), rows x, y, z; pos >> 32 is the nearest voxel.
+// The numpy reference (mlrecon/compound/hits.py) does the same integer operations, so nearest-voxel hits are
+// identical. Accumulation is order independent: integer atomics for nearest voxel (exact), float
+// compare-and-swap adds for the trilinear mean (within float rounding of the reference), atomic_max on
+// order stamps for LATEST (the last hit in paste order wins, as in the reference).
+//
+// Work decomposition: get_global_id(0) = chunk of CHUNK consecutive pasted pixels (pixel_index order, i.e.
+// row-major), get_global_id(1) = frame within the batch. Consecutive pixels of a row mostly land in the same
+// voxel, so nearest-voxel kernels merge runs locally and issue one atomic per run.
+//
+// Build options: -DPIXEL_T=uchar|ushort -DCHUNK=n
+
+#pragma OPENCL EXTENSION cl_khr_int64_base_atomics : enable
+#pragma OPENCL FP_CONTRACT OFF
+
+#ifndef PIXEL_T
+#define PIXEL_T uchar
+#endif
+#ifndef CHUNK
+#define CHUNK 32
+#endif
+
+#define FIXED_SHIFT 32
+#define HALF_FIXED ((long)1 << 31)
+#define FRAC_MASK (((long)1 << 32) - 1)
+
+// Flat voxel index of pixel (u, v) of frame f, or -1 outside the grid.
+inline long nn_voxel(__global const long* mats, int f, int u, int v, int nx, int ny, int nz) {
+    __global const long* m = mats + 9 * f;
+    long px = m[0] * u + m[1] * v + m[2];
+    long py = m[3] * u + m[4] * v + m[5];
+    long pz = m[6] * u + m[7] * v + m[8];
+    long ix = px >> FIXED_SHIFT, iy = py >> FIXED_SHIFT, iz = pz >> FIXED_SHIFT;
+    if (ix < 0 || ix >= nx || iy < 0 || iy >= ny || iz < 0 || iz >= nz) return -1;
+    return (iz * ny + iy) * (long)nx + ix;
+}
+
+// Nearest voxel, MEAN: integer sums and counts (exact, order independent).
+__kernel void nn_mean(__global const PIXEL_T* frames, __global const int* pixel_index, const int n_pix,
+                      const int width, const int frame_stride, __global const long* mats,
+                      const int nx, const int ny, const int nz,
+                      __global uint* sum, __global uint* count, const uint reject_below) {
+    int c = get_global_id(0), f = get_global_id(1);
+    int k0 = c * CHUNK, k1 = min(k0 + CHUNK, n_pix);
+    __global const PIXEL_T* fr = frames + (long)f * frame_stride;
+    long cur = -1;
+    uint acc_s = 0, acc_n = 0;
+    for (int k = k0; k < k1; ++k) {
+        int p = pixel_index[k];
+        uint val = (uint)fr[p];
+        if (val < reject_below) continue;
+        long vox = nn_voxel(mats, f, p % width, p / width, nx, ny, nz);
+        if (vox != cur) {
+            if (cur >= 0) { atomic_add(sum + cur, acc_s); atomic_add(count + cur, acc_n); }
+            cur = vox; acc_s = 0; acc_n = 0;
+        }
+        if (vox >= 0) { acc_s += val; acc_n += 1; }
+    }
+    if (cur >= 0) { atomic_add(sum + cur, acc_s); atomic_add(count + cur, acc_n); }
+}
+
+// Nearest voxel, MAXIMUM: atomic_max of values (exact), hit counts.
+__kernel void nn_max(__global const PIXEL_T* frames, __global const int* pixel_index, const int n_pix,
+                     const int width, const int frame_stride, __global const long* mats,
+                     const int nx, const int ny, const int nz,
+                     __global uint* value, __global uint* count, const uint reject_below) {
+    int c = get_global_id(0), f = get_global_id(1);
+    int k0 = c * CHUNK, k1 = min(k0 + CHUNK, n_pix);
+    __global const PIXEL_T* fr = frames + (long)f * frame_stride;
+    long cur = -1;
+    uint acc_m = 0, acc_n = 0;
+    for (int k = k0; k < k1; ++k) {
+        int p = pixel_index[k];
+        uint val = (uint)fr[p];
+        if (val < reject_below) continue;
+        long vox = nn_voxel(mats, f, p % width, p / width, nx, ny, nz);
+        if (vox != cur) {
+            if (cur >= 0) { atomic_max(value + cur, acc_m); atomic_add(count + cur, acc_n); }
+            cur = vox; acc_m = 0; acc_n = 0;
+        }
+        if (vox >= 0) { acc_m = max(acc_m, val); acc_n += 1; }
+    }
+    if (cur >= 0) { atomic_max(value + cur, acc_m); atomic_add(count + cur, acc_n); }
+}
+
+// Nearest voxel, LATEST, pass 1: stamp each voxel with the largest paste-order key that hits it.
+__kernel void nn_latest_stamp(__global const PIXEL_T* frames, __global const int* pixel_index, const int n_pix,
+                              const int width, const int frame_stride, __global const long* mats,
+                              const int nx, const int ny, const int nz,
+                              __global uint* stamp, __global uint* count, const uint reject_below,
+                              const uint base) {
+    int c = get_global_id(0), f = get_global_id(1);
+    int k0 = c * CHUNK, k1 = min(k0 + CHUNK, n_pix);
+    __global const PIXEL_T* fr = frames + (long)f * frame_stride;
+    long cur = -1;
+    uint key_max = 0, acc_n = 0;
+    for (int k = k0; k < k1; ++k) {
+        int p = pixel_index[k];
+        if ((uint)fr[p] < reject_below) continue;
+        long vox = nn_voxel(mats, f, p % width, p / width, nx, ny, nz);
+        if (vox != cur) {
+            if (cur >= 0) { atomic_max(stamp + cur, key_max); atomic_add(count + cur, acc_n); }
+            cur = vox; key_max = 0; acc_n = 0;
+        }
+        if (vox >= 0) { key_max = base + (uint)(f * n_pix + k); acc_n += 1; }
+    }
+    if (cur >= 0) { atomic_max(stamp + cur, key_max); atomic_add(count + cur, acc_n); }
+}
+
+// Nearest voxel, LATEST, pass 2: the hit whose key won writes its value.
+__kernel void nn_latest_write(__global const PIXEL_T* frames, __global const int* pixel_index, const int n_pix,
+                              const int width, const int frame_stride, __global const long* mats,
+                              const int nx, const int ny, const int nz,
+                              __global const uint* stamp, __global uint* value, const uint reject_below,
+                              const uint base) {
+    int c = get_global_id(0), f = get_global_id(1);
+    int k0 = c * CHUNK, k1 = min(k0 + CHUNK, n_pix);
+    __global const PIXEL_T* fr = frames + (long)f * frame_stride;
+    for (int k = k0; k < k1; ++k) {
+        int p = pixel_index[k];
+        uint val = (uint)fr[p];
+        if (val < reject_below) continue;
+        long vox = nn_voxel(mats, f, p % width, p / width, nx, ny, nz);
+        if (vox >= 0 && stamp[vox] == base + (uint)(f * n_pix + k)) value[vox] = val;
+    }
+}
+
+inline void atomic_add_float(volatile __global float* addr, float x) {
+    union { uint u; float f; } old, upd;
+    do {
+        old.f = *addr;
+        upd.f = old.f + x;
+    } while (atomic_cmpxchg((volatile __global uint*)addr, old.u, upd.u) != old.u);
+}
+
+// Trilinear cell of pixel (u, v): base voxel, fractions, and whether the whole 2x2x2 cell is inside.
+inline int lin_cell(__global const long* mats, int f, int u, int v, int nx, int ny, int nz,
+                    long* b, double* fr) {
+    __global const long* m = mats + 9 * f;
+    long inside = 1;
+    for (int a = 0; a < 3; ++a) {
+        long pos = m[3 * a] * u + m[3 * a + 1] * v + m[3 * a + 2] - HALF_FIXED;
+        long base = pos >> FIXED_SHIFT;
+        long frac = pos & FRAC_MASK;
+        long upper = base + (frac != 0);
+        long n = a == 0 ? nx : (a == 1 ? ny : nz);
+        if (base < 0 || upper >= n) inside = 0;
+        b[a] = base;
+        fr[a] = (double)frac / 4294967296.0;
+    }
+    return (int)inside;
+}
+
+// Trilinear splat. mode 0 = MEAN (weighted sums), 1 = MAXIMUM, 2 = LATEST stamps (corners with w >= 1/8).
+__kernel void lin_splat(__global const PIXEL_T* frames, __global const int* pixel_index, const int n_pix,
+                        const int width, const int frame_stride, __global const long* mats,
+                        const int nx, const int ny, const int nz,
+                        __global float* wsum, __global float* vsum, __global uint* value, __global uint* count,
+                        const uint reject_below, const int mode, const uint base_key) {
+    int c = get_global_id(0), f = get_global_id(1);
+    int k0 = c * CHUNK, k1 = min(k0 + CHUNK, n_pix);
+    __global const PIXEL_T* frm = frames + (long)f * frame_stride;
+    for (int k = k0; k < k1; ++k) {
+        int p = pixel_index[k];
+        uint val = (uint)frm[p];
+        if (val < reject_below) continue;
+        long b[3];
+        double fr[3];
+        if (!lin_cell(mats, f, p % width, p / width, nx, ny, nz, b, fr)) continue;
+        for (int j = 7; j >= 0; --j) {
+            int dx = (j >> 2) & 1, dy = (j >> 1) & 1, dz = j & 1;
+            double wx = dx ? fr[0] : 1.0 - fr[0];
+            double wy = dy ? fr[1] : 1.0 - fr[1];
+            double wz = dz ? fr[2] : 1.0 - fr[2];
+            double w = wx * (wy * wz);
+            if (w <= 0.0) continue;
+            long vox = ((b[2] + dz) * ny + (b[1] + dy)) * (long)nx + (b[0] + dx);
+            if (mode == 0) {
+                atomic_add_float(wsum + vox, (float)w);
+                atomic_add_float(vsum + vox, (float)(w * (double)val));
+                atomic_inc(count + vox);
+            } else if (w >= 0.125) {
+                if (mode == 1) atomic_max(value + vox, val);
+                else atomic_max(value + vox, base_key + (uint)((f * n_pix + k) * 8 + (7 - j)));
+                atomic_inc(count + vox);
+            }
+        }
+    }
+}
+
+// LATEST trilinear, pass 2: write the value of the winning (pixel, corner) key.
+__kernel void lin_latest_write(__global const PIXEL_T* frames, __global const int* pixel_index, const int n_pix,
+                               const int width, const int frame_stride, __global const long* mats,
+                               const int nx, const int ny, const int nz,
+                               __global const uint* stamp, __global uint* value,
+                               const uint reject_below, const uint base_key) {
+    int c = get_global_id(0), f = get_global_id(1);
+    int k0 = c * CHUNK, k1 = min(k0 + CHUNK, n_pix);
+    __global const PIXEL_T* frm = frames + (long)f * frame_stride;
+    for (int k = k0; k < k1; ++k) {
+        int p = pixel_index[k];
+        uint val = (uint)frm[p];
+        if (val < reject_below) continue;
+        long b[3];
+        double fr[3];
+        if (!lin_cell(mats, f, p % width, p / width, nx, ny, nz, b, fr)) continue;
+        for (int j = 7; j >= 0; --j) {
+            int dx = (j >> 2) & 1, dy = (j >> 1) & 1, dz = j & 1;
+            double w = (dx ? fr[0] : 1.0 - fr[0]) * ((dy ? fr[1] : 1.0 - fr[1]) * (dz ? fr[2] : 1.0 - fr[2]));
+            if (w < 0.125) continue;
+            long vox = ((b[2] + dz) * ny + (b[1] + dy)) * (long)nx + (b[0] + dx);
+            if (stamp[vox] == base_key + (uint)((f * n_pix + k) * 8 + (7 - j))) value[vox] = val;
+        }
+    }
+}
+
+// Rebase LATEST stamps before the key counter would wrap: every stamped voxel keeps key 1.
+__kernel void rebase_stamps(__global uint* stamp) {
+    size_t i = get_global_id(0);
+    stamp[i] = stamp[i] ? 1u : 0u;
+}
+
+// MEAN finalisation, nearest voxel: round half up of sum / count in integers (exact).
+__kernel void finish_nn_mean(__global const uint* sum, __global const uint* count, __global uint* out) {
+    size_t i = get_global_id(0);
+    ulong c = count[i];
+    out[i] = c ? (uint)((2 * (ulong)sum[i] + c) / (2 * c)) : 0u;
+}
+
+// MEAN finalisation, trilinear: round half up of vsum / wsum.
+__kernel void finish_lin_mean(__global const float* vsum, __global const float* wsum, __global uint* out) {
+    size_t i = get_global_id(0);
+    float w = wsum[i];
+    out[i] = w > 0.0f ? (uint)floor(vsum[i] / w + 0.5f) : 0u;
+}
