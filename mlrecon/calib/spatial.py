@@ -1,0 +1,306 @@
+"""Image-to-probe calibration from segmented N-wire dots.
+
+Pipeline (the PLUS fCal method, then a refinement):
+
+1. For each frame the segmented dots give the diagonal wire's point in the Phantom frame
+   (:meth:`NWireGeometry.middle_points_phantom`), mapped to the Probe frame with
+   ``T_Probe_Phantom = (T_Reference_Probe)^-1 T_Reference_Phantom``.
+2. :func:`fit_image_to_probe_lsq`: each row of ImageToProbe by linear least squares on the middle-wire
+   correspondences, iteratively dropping equations whose residual is more than 3 standard deviations from
+   the mean (PLUS's ``LSQRMinimize``); the third column is completed as the normalised cross product of
+   the first two, scaled to their mean length.
+3. :func:`refine_wire_distance`: starting from that, minimise the 3D distance of *every* segmented dot
+   (outer wires included) mapped into the Phantom frame to its wire line, over a similarity-constrained
+   ImageToProbe (rotation, translation, two pixel spacings), with a robust loss.
+
+:func:`reprojection_errors_3d` / :func:`plus_error_statistics` compute PLUS's 3D reprojection error
+("PRE3D"): for every middle-wire point, the distance between ImageToProbe applied to its pixel position and
+its position in the Probe frame from the phantom geometry; mean and standard deviation are taken over the
+smallest 95 % of these distances, as ``vtkPlusProbeCalibrationAlgo`` does.
+Matrices are millimetres (pixels -> mm for ImageToProbe) as in PLUS files.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from mlrecon.calib.nwire import NWireGeometry
+from mlrecon.errors import UserError
+
+MIN_EQUATIONS = 8
+MIN_FRAMES = 10
+
+
+def homogeneous_px(points_px: np.ndarray) -> np.ndarray:
+    """``(..., 2)`` pixel points -> ``(..., 4)`` homogeneous ``(u, v, 0, 1)``."""
+    p = np.asarray(points_px, float)
+    out = np.zeros(p.shape[:-1] + (4,))
+    out[..., :2] = p
+    out[..., 3] = 1.0
+    return out
+
+
+def middle_points_probe(
+    geometry: NWireGeometry, dots_px: np.ndarray, t_probe_phantom: np.ndarray
+) -> np.ndarray:
+    """Middle-wire points in the Probe frame.
+
+    Parameters
+    ----------
+    dots_px : np.ndarray
+        ``(F, n, 3, 2)`` dots, pixels.
+    t_probe_phantom : np.ndarray
+        ``(F, 4, 4)`` mm.
+
+    Returns
+    -------
+    np.ndarray
+        ``(F, n, 3)`` mm.
+    """
+    m_ph = geometry.middle_points_phantom(dots_px)
+    return np.einsum("fij,fnj->fni", t_probe_phantom[:, :3, :3], m_ph) + t_probe_phantom[:, None, :3, 3]
+
+
+def lsq_with_outlier_rejection(
+    a: np.ndarray, b: np.ndarray, sigma: float = 3.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares ``a x = b``, dropping equations with ``|r - mean(r)| >= sigma std(r)`` until none remain.
+
+    Parameters
+    ----------
+    a : np.ndarray
+        ``(m, k)``.
+    b : np.ndarray
+        ``(m,)``.
+
+    Returns
+    -------
+    x : np.ndarray
+        ``(k,)``.
+    kept : np.ndarray
+        ``(m,)`` bool, equations used in the final fit.
+    """
+    kept = np.ones(len(b), bool)
+    x = np.zeros(a.shape[1])
+    while True:
+        if kept.sum() <= MIN_EQUATIONS:
+            raise UserError(
+                f"calibration has only {int(kept.sum())} usable equations, more than 8 are needed"
+            )
+        x = np.linalg.lstsq(a[kept], b[kept], rcond=None)[0]
+        r = a[kept] @ x - b[kept]
+        mean, std = r.mean(), r.std()
+        bad = np.abs(r - mean) >= sigma * std if std > 0 else np.zeros(len(r), bool)
+        if not bad.any():
+            return x, kept
+        idx = np.flatnonzero(kept)
+        kept[idx[bad]] = False
+
+
+def complete_third_column(t: np.ndarray) -> np.ndarray:
+    """Set column 2 of a pixels->mm ImageToProbe to ``x cross y`` normalised, scaled to mean(|x|, |y|)."""
+    t = np.array(t, float)
+    x, y = t[:3, 0], t[:3, 1]
+    z = np.cross(x, y)
+    z = z / np.linalg.norm(z) * (np.linalg.norm(x) + np.linalg.norm(y)) / 2
+    t[:3, 2] = z
+    t[3] = [0, 0, 0, 1]
+    return t
+
+
+def fit_image_to_probe_lsq(image_px: np.ndarray, probe_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """PLUS's linear least-squares ImageToProbe from middle-wire correspondences.
+
+    Parameters
+    ----------
+    image_px : np.ndarray
+        ``(m, 2)`` middle-wire dots, pixels.
+    probe_mm : np.ndarray
+        ``(m, 3)`` the same points in the Probe frame, mm.
+
+    Returns
+    -------
+    t_probe_image : np.ndarray
+        ``(4, 4)`` pixels -> mm.
+    outlier : np.ndarray
+        ``(m,)`` bool: dropped from the fit of at least one row.
+    """
+    a = homogeneous_px(image_px)[:, [0, 1, 3]]
+    t = np.zeros((4, 4))
+    outlier = np.zeros(len(a), bool)
+    for row in range(3):
+        x, kept = lsq_with_outlier_rejection(a, probe_mm[:, row])
+        t[row, [0, 1, 3]] = x
+        outlier |= ~kept
+    return complete_third_column(t), outlier
+
+
+def reprojection_errors_3d(
+    t_probe_image: np.ndarray, image_px: np.ndarray, probe_mm: np.ndarray
+) -> np.ndarray:
+    """PLUS PRE3D per middle-wire point: ``|T (u, v, 0, 1) - p_probe|`` in mm; ``(...)`` like the inputs."""
+    mapped = homogeneous_px(image_px) @ np.asarray(t_probe_image, float).T
+    return np.linalg.norm(mapped[..., :3] - probe_mm, axis=-1)
+
+
+def plus_error_statistics(errors: np.ndarray, keep: float = 0.95) -> tuple[float, float, float]:
+    """Mean, population std and max over the smallest ``round(keep * n)`` errors (PLUS ComputePercentile)."""
+    e = np.sort(np.asarray(errors, float).ravel())
+    k = int(np.floor(len(e) * keep + 0.5))
+    if k <= 0:
+        raise UserError("no reprojection errors to summarise (no frame was segmented)")
+    e = e[:k]
+    return float(e.mean()), float(e.std()), float(e[-1])
+
+
+def _points_to_lines(points: np.ndarray, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Perpendicular offset vectors ``(..., 3)`` from points to lines (broadcasting)."""
+    r = points - origins
+    return r - (r * dirs).sum(-1, keepdims=True) * dirs
+
+
+def wire_distances(
+    t_probe_image: np.ndarray, dots_px: np.ndarray, t_phantom_probe: np.ndarray, geometry: NWireGeometry
+) -> np.ndarray:
+    """3D distance of each segmented dot (mapped to the Phantom frame) to its wire, ``(F, n, 3)`` mm."""
+    f = dots_px.shape[0]
+    pts = homogeneous_px(dots_px.reshape(f, -1, 2)) @ np.asarray(t_probe_image).T  # (F, 3n, 4) in probe
+    ph = np.einsum("fij,fkj->fki", t_phantom_probe, pts)[..., :3]
+    o, d = geometry.wire_lines()
+    return np.linalg.norm(_points_to_lines(ph, o[None], d[None]), axis=-1).reshape(dots_px.shape[:-1])
+
+
+def _params_to_matrix(p: np.ndarray) -> np.ndarray:
+    t = np.eye(4)
+    r = Rotation.from_rotvec(p[:3]).as_matrix()
+    t[:3, 0] = r[:, 0] * p[6]
+    t[:3, 1] = r[:, 1] * p[7]
+    t[:3, 2] = r[:, 2] * (p[6] + p[7]) / 2
+    t[:3, 3] = p[3:6]
+    return t
+
+
+def _matrix_to_params(t: np.ndarray) -> np.ndarray:
+    sx, sy = np.linalg.norm(t[:3, 0]), np.linalg.norm(t[:3, 1])
+    x = t[:3, 0] / sx
+    y = t[:3, 1] - (t[:3, 1] @ x) * x
+    y /= np.linalg.norm(y)
+    r = np.column_stack([x, y, np.cross(x, y)])
+    return np.concatenate([Rotation.from_matrix(r).as_rotvec(), t[:3, 3], [sx, sy]])
+
+
+def refine_wire_distance(
+    t0: np.ndarray,
+    dots_px: np.ndarray,
+    t_phantom_probe: np.ndarray,
+    geometry: NWireGeometry,
+    loss_scale_mm: float = 0.5,
+) -> np.ndarray:
+    """Refine ImageToProbe by minimising every dot's 3D distance to its wire.
+
+    Parameters
+    ----------
+    t0 : np.ndarray
+        ``(4, 4)`` starting ImageToProbe, pixels -> mm.
+    dots_px : np.ndarray
+        ``(F, n, 3, 2)`` dots of the frames to use.
+    t_phantom_probe : np.ndarray
+        ``(F, 4, 4)`` mm.
+    loss_scale_mm : float
+        Scale of the soft-L1 robust loss on the point-to-wire residuals.
+
+    Returns
+    -------
+    np.ndarray
+        ``(4, 4)`` ImageToProbe with orthogonal image axes (rotation, translation, two pixel spacings).
+    """
+    f = dots_px.shape[0]
+    hom = homogeneous_px(dots_px.reshape(f, -1, 2))
+    o, d = geometry.wire_lines()
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        t = _params_to_matrix(p)
+        m = np.einsum("fij,jk->fik", t_phantom_probe, t)  # phantom <- image per frame
+        ph = np.einsum("fij,fkj->fki", m, hom)[..., :3]
+        return _points_to_lines(ph, o[None], d[None]).ravel()
+
+    p0 = _matrix_to_params(t0)
+    sol = least_squares(residuals, p0, loss="soft_l1", f_scale=loss_scale_mm, x_scale="jac", max_nfev=200)
+    return _params_to_matrix(sol.x)
+
+
+@dataclass
+class SpatialCalibrationResult:
+    """ImageToProbe (pixels -> mm) and its PLUS-comparable errors."""
+
+    image_to_probe: np.ndarray
+    image_to_probe_lsq: np.ndarray
+    pre3d_validation_mean_mm: float
+    pre3d_validation_std_mm: float
+    pre3d_calibration_mean_mm: float
+    pre3d_calibration_std_mm: float
+    pre3d_validation_lsq_mean_mm: float
+    outlier_points: int
+
+
+def fit_and_refine(
+    geometry: NWireGeometry,
+    dots_px: np.ndarray,
+    t_probe_phantom: np.ndarray,
+    outer_weight: float = 0.1,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """LSQ ImageToProbe with outlier rejection, then the 3D wire-distance refinement.
+
+    The refinement minimises, over a general pixels -> mm ImageToProbe (columns 0, 1, 3), the 3D distance of
+    every middle-wire dot to its point on the diagonal wire (Carbajal's middle-wire position) plus
+    ``outer_weight`` times the 3D distance of every outer-wire dot to its wire line, on the frames the
+    least-squares step did not reject.
+
+    Parameters
+    ----------
+    dots_px : np.ndarray
+        ``(F, n, 3, 2)`` dots, pixels.
+    t_probe_phantom : np.ndarray
+        ``(F, 4, 4)`` mm.
+
+    Returns
+    -------
+    t_refined, t_lsq : np.ndarray
+        ``(4, 4)`` pixels -> mm.
+    outlier_frames : np.ndarray
+        ``(F,)`` bool: a middle-wire point of the frame was rejected by the least-squares step.
+    """
+    f, n = dots_px.shape[:2]
+    if f < MIN_FRAMES:
+        raise UserError(f"only {f} calibration frames were segmented, at least {MIN_FRAMES} are needed")
+    mid_probe = middle_points_probe(geometry, dots_px, t_probe_phantom)
+    t_lsq, outlier = fit_image_to_probe_lsq(dots_px[:, :, 1].reshape(-1, 2), mid_probe.reshape(-1, 3))
+    outlier_frames = outlier.reshape(f, n).any(axis=1)
+    keep = ~outlier_frames
+    dots_k = dots_px[keep]
+    t_ph_probe = np.linalg.inv(t_probe_phantom[keep])
+    hom = homogeneous_px(dots_k.reshape(len(dots_k), -1, 2))
+    mid_ph = geometry.middle_points_phantom(dots_k)
+    o, d = geometry.wire_lines()
+    mid_idx = np.arange(n) * 3 + 1
+    outer_idx = np.setdiff1d(np.arange(3 * n), mid_idx)
+
+    def matrix(p: np.ndarray) -> np.ndarray:
+        t = np.eye(4)
+        t[:3, 0], t[:3, 1], t[:3, 3] = p[0:3], p[3:6], p[6:9]
+        return complete_third_column(t)
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        m = np.einsum("fij,jk->fik", t_ph_probe, matrix(p))
+        ph = np.einsum("fij,fkj->fki", m, hom)[..., :3]
+        r_mid = (ph[:, mid_idx] - mid_ph).ravel()
+        r_out = _points_to_lines(ph[:, outer_idx], o[None, outer_idx], d[None, outer_idx]).ravel()
+        return np.concatenate([r_mid, outer_weight * r_out])
+
+    p0 = np.concatenate([t_lsq[:3, 0], t_lsq[:3, 1], t_lsq[:3, 3]])
+    sol = least_squares(residuals, p0, x_scale="jac", method="lm")
+    return matrix(sol.x), t_lsq, np.asarray(outlier_frames, bool)
