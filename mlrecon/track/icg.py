@@ -41,11 +41,11 @@ class ICGConfig:
     line_half: int = 8
     depth_sigma_m: float = 0.002
     region_sigma_min_px: float = 1.0
-    region_weight: float = 1.0
+    region_weight: float = 0.2
     use_region: bool = True
     occlusion_m: float = 0.01
-    tikhonov_rot: float = 1.0e3
-    tikhonov_trans: float = 1.0e5
+    tikhonov_rot: float = 10.0
+    tikhonov_trans: float = 1.0e3
     hist_bits: int = 4
     hist_learning_rate: float = 0.2
     min_valid_fraction: float = 0.3
@@ -331,12 +331,16 @@ class ICGTracker:
         self.hist.update(fg, bg, rate)
 
     def _region_system(
-        self, color: np.ndarray, cp: np.ndarray, cn: np.ndarray, scale: float
+        self, color: np.ndarray, cp: np.ndarray, cn: np.ndarray, scale: float, depth: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
         """Correspondence lines of one pass: centres, normals, mean, variance, validity, count."""
         c, e, ok = self._contour_lines(cp, cn)
         H, W = color.shape[:2]
         ok &= (c[:, 0] >= 0) & (c[:, 0] < W) & (c[:, 1] >= 0) & (c[:, 1] < H)
+        if depth is not None:
+            # occlusion handling: a contour point behind a nearer measurement (the hand) gives no line
+            _, _, occ, _ = depth_correspondences(cp, cn, depth, self.K, np.inf, self.cfg.occlusion_m)
+            ok &= ~occ
         mean = np.zeros(len(cp))
         var = np.ones(len(cp))
         if np.any(ok):
@@ -381,7 +385,7 @@ class ICGTracker:
             q, ok, _, _ = depth_correspondences(sp, sn, depth, self.K, radius, cfg.occlusion_m)
             n_d = int(np.sum(ok))
             if use_region:
-                c0, e0, mu, var, rok, n_r = self._region_system(color, cp, cn, scale)
+                c0, e0, mu, var, rok, n_r = self._region_system(color, cp, cn, scale, depth)
             # model points in the model frame of this pass's view, kept fixed across the iterations
             Tinv_R, Tinv_t = T[:3, :3].T, -T[:3, :3].T @ T[:3, 3]
             sp_m, sn_m = sp[ok] @ Tinv_R.T + Tinv_t, sn[ok] @ Tinv_R.T
