@@ -151,6 +151,8 @@ class RerunSink:
         blueprint: bool = True,
     ) -> None:
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
+        # Rerun's automatic "log_time" timeline is the wall clock of the log call; ours is the message time.
+        self.rec.set_log_time_enabled(False)
         self._us_topic = us_topic
         bp = default_blueprint(us_topic=us_topic) if blueprint else None
         self.rrd_path = Path(rrd_path) if rrd_path is not None else None
