@@ -199,12 +199,12 @@ def mcap_to_sequence(
             image_times.append(t)
         elif topic == FIELDS_CHANNEL and isinstance(payload, Text):
             try:
-                f = json.loads(payload.text)
+                obj = json.loads(payload.text)
             except json.JSONDecodeError as e:
                 raise UserError(f"{p}: a {FIELDS_CHANNEL} message at {t} ns is not JSON ({e.msg})") from e
-            if not isinstance(f, dict):
+            if not isinstance(obj, dict):
                 raise UserError(f"{p}: a {FIELDS_CHANNEL} message at {t} ns is not a JSON object")
-            fields.append({str(k): str(v) for k, v in f.items()})
+            fields.append({str(k): str(v) for k, v in obj.items()})
         elif isinstance(payload, Pose) and topic.startswith("/"):
             poses.setdefault(topic, []).append((t, payload))
     if info and fields:
