@@ -1,1 +1,1 @@
-"""The simulator: RGB-D camera, probe, hand, phantoms, B-mode images, trajectories, faults, with ground truth."""
+"""The simulator: RGB-D camera, probe, hand, phantoms, B-mode, trajectories and faults, with ground truth."""
