@@ -75,7 +75,7 @@ def sample_recording(path: Path, *, summary: bool = True, chunk_size: int = 600)
 
 
 def _mutate(data: bytes, ops: list[tuple[int, int, int, bytes]]) -> bytes:
-    """Apply (kind, position, length, bytes) edits: 0 truncate, 1 xor bytes, 2 overwrite, 3 insert, 4 delete."""
+    """Apply (kind, position, length, bytes) edits: 0 truncate, 1 xor, 2 overwrite, 3 insert, 4 delete."""
     b = bytearray(data)
     for kind, pos, length, extra in ops:
         if not b:
