@@ -21,6 +21,8 @@ import yaml
 STAGE_KEYS = ("name", "uses", "inputs", "outputs", "params", "cadence", "policy", "queue", "on_error")
 ON_ERROR = ("stop", "skip", "restart")
 POLICIES = ("block", "drop-oldest", "latest")
+STATS_CHANNEL = "/runtime/stats"
+"""Channel the runtime itself writes (per-stage StageStats); a stage may not write it."""
 MAX_NODES = 200_000
 """Upper bound on converted YAML nodes (alias expansion bombs stop here with a problem)."""
 

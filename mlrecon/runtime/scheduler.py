@@ -32,11 +32,11 @@ from typing import Any, Protocol
 import numpy as np
 
 from mlrecon.runtime import messages
+from mlrecon.runtime.graph import STATS_CHANNEL
 from mlrecon.runtime.messages import StageStats
 from mlrecon.runtime.stage import ANY, InputPort, Out, Stage, StageConfigError, StageContext
 from mlrecon.runtime.validate import Graph, Node
 
-STATS_CHANNEL = "/runtime/stats"
 _RING = 1 << 14
 
 

@@ -17,6 +17,7 @@ from typing import Any
 
 from mlrecon.runtime import messages
 from mlrecon.runtime.graph import (
+    STATS_CHANNEL,
     GraphError,
     GraphSpec,
     Loc,
@@ -403,6 +404,14 @@ def validate_spec(
     writers: dict[str, int] = {}
     for n in nodes:
         for port, ch in n.outputs.items():
+            if ch == STATS_CHANNEL:
+                problems.append(
+                    Problem(
+                        doc.loc(spec_of[n.name].path + ("outputs", port)),
+                        f"{STATS_CHANNEL} is written by the runtime; stage {n.name!r} may not write it",
+                    )
+                )
+                continue
             if ch in writers:
                 other = nodes[writers[ch]]
                 oloc = doc.loc(spec_of[other.name].path + ("outputs",) + (_port_of(other.outputs, ch),))
@@ -486,7 +495,7 @@ def validate_spec(
     record = spec.record
     if record is not None and rec is not None:
         for i, ch in enumerate(record):
-            if ch not in writers and ch not in rec:
+            if ch not in writers and ch not in rec and ch != STATS_CHANNEL:
                 problems.append(
                     Problem(
                         doc.loc(("record", i)),
