@@ -192,8 +192,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(result))
     else:
         print(
-            f"wrote {out} ({nx}x{ny}x{nz} voxels, {result['spacing_mm'][0]:.3g} mm, "
-            f"{100 * result['covered_fraction']:.1f}% covered) and {result['coverage']} "
-            f"in {result['seconds']:.1f} s"
+            f"wrote {out} ({nx}x{ny}x{nz} voxels, {vol.spacing[0] * 1e3:.3g} mm, "
+            f"{100 * np.count_nonzero(cov) / cov.size:.1f}% covered) and {coverage_path(out)} "
+            f"in {time.perf_counter() - t0:.1f} s"
         )
     return 0
