@@ -85,7 +85,7 @@ def test_run_bad_graph_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert "no such recording" in capsys.readouterr().err
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
     assert main(["run", str(write(tmp_path, PIPE)), "--input", str(tmp_path / "junk.mcap")]) == 2
-    assert "not a readable MCAP recording" in capsys.readouterr().err
+    assert "junk.mcap: not an MCAP file" in capsys.readouterr().err
     assert main(["run", str(tmp_path / "missing.yaml")]) == 2
     assert "no such pipeline file" in capsys.readouterr().err
 

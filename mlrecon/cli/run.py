@@ -238,9 +238,12 @@ def run(args: argparse.Namespace) -> int:
         "interrupted": result.stopped is not None,
         "error": str(result.error) if result.error else None,
         "warnings": result.warnings,
+        "warning_count": result.warning_count,
         "exit_code": code,
     }
     if args.json:
+        if result.error is not None:
+            print(f"mlrecon: {result.error}", file=sys.stderr)
         print(json.dumps(summary))
     else:
         print(_stats_table(result.stats), file=sys.stderr)

@@ -38,6 +38,7 @@ from mlrecon.runtime.stage import ANY, InputPort, Out, Stage, StageConfigError, 
 from mlrecon.runtime.validate import Graph, Node
 
 _RING = 1 << 14
+MAX_WARNINGS = 100
 
 
 class Sink(Protocol):
@@ -283,6 +284,7 @@ class RunResult:
     stopped: str | None = None
     error: StageFailed | None = None
     warnings: list[str] = dataclasses.field(default_factory=list)
+    warning_count: int = 0
 
 
 class Scheduler:
@@ -333,6 +335,7 @@ class Scheduler:
         self.duration_s = duration_s
         self.stats_interval_s = stats_interval_s
         self.warnings: list[str] = []
+        self.warning_count = 0
         self._log = log
         self._end = threading.Event()
         self._interrupted = False
@@ -350,9 +353,14 @@ class Scheduler:
         self._end.set()
 
     def warn(self, message: str) -> None:
-        self.warnings.append(message)
-        if self._log is not None:
-            self._log(message)
+        """Report a warning; the first ``MAX_WARNINGS`` are kept and logged, the rest only counted."""
+        self.warning_count += 1
+        if len(self.warnings) < MAX_WARNINGS:
+            self.warnings.append(message)
+            if self._log is not None:
+                self._log(message)
+        elif self.warning_count == MAX_WARNINGS + 1 and self._log is not None:
+            self._log(f"more than {MAX_WARNINGS} warnings; counting the rest")
 
     def _context(self, node: Node) -> StageContext:
         rng = np.random.default_rng(stage_seed(self.graph.seed, node.name))
@@ -410,6 +418,7 @@ class Scheduler:
             stopped,
             error,
             list(self.warnings),
+            self.warning_count,
         )
 
     def _recording(self) -> Iterator[tuple[str, str, int, bytes]]:
