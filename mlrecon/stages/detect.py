@@ -18,7 +18,7 @@ from mlrecon.track.divergence import (
     tracked_centroid_visible,
     visual_centroid,
 )
-from mlrecon.track.probe_model import TimeBuffer, probe_mesh_from_context
+from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
 
 
 @register_stage("detect.divergence")
@@ -29,27 +29,37 @@ class DivergenceDetector(Stage):
     A tracker without a pose while the probe is visible counts as diverged (it needs a (re)initialisation);
     a probe that is not visible gives an invalid, non-diverged check."""
 
+    @property
+    def pv(self) -> dict[str, Any]:
+        return param_values(self)
+
     inputs = {
         "mask": InputPort(Image, "probe mask (mono8, non-zero = probe)", cadence_hz=3.0),
         "depth": InputPort(Image, "depth (32FC1, metres)"),
         "calibration": InputPort(CameraInfo, "camera intrinsics"),
         "pose": InputPort(Pose, "tracked pose T_C_P at the frame times (the tracker's raw output)"),
     }
-    outputs = {"divergence": OutputPort(DivergenceCheck, "every check: centroids, distance, threshold, verdict")}
+    outputs = {
+        "divergence": OutputPort(DivergenceCheck, "every check: centroids, distance, threshold, verdict")
+    }
     params = {
         "d_min": Param(float, 0.1, "nearest valid depth, metres", min=0.0),
         "d_max": Param(float, 2.0, "farthest valid depth, metres", min=0.0),
         "eta": Param(float, 0.8, "threshold factor on the half bounding-box diagonal", min=0.0),
         "delta_0": Param(float, 0.030, "threshold offset, metres", min=0.0),
         "min_pixels": Param(int, 50, "fewest valid mask pixels for the probe to count as visible", min=1),
-        "tracked_centroid": Param(str, "visible", "visible: mean of the rendered visible surface (matches "
-                                  "c_vis); bbox: bounding-box centre", choices=("visible", "bbox")),
+        "tracked_centroid": Param(
+            str,
+            "visible",
+            "visible: mean of the rendered visible surface (matches c_vis); bbox: bounding-box centre",
+            choices=("visible", "bbox"),
+        ),
     }
 
     def setup(self) -> None:
         self.mesh = probe_mesh_from_context(self.context)
         self.threshold = divergence_threshold(
-            bounding_box_dims(self.mesh), float(self.params["eta"]), float(self.params["delta_0"])
+            bounding_box_dims(self.mesh), float(self.pv["eta"]), float(self.pv["delta_0"])
         )
         self.K: np.ndarray | None = None
         self.size = (0, 0)
@@ -62,10 +72,11 @@ class DivergenceDetector(Stage):
         if not pose.valid:
             return None
         T = np.asarray(pose.T, float)
-        if self.params["tracked_centroid"] == "visible" and self.K is not None:
+        if self.pv["tracked_centroid"] == "visible" and self.K is not None:
             r = render(self.mesh, T, self.K, self.size[0], self.size[1])
-            c = tracked_centroid_visible(r.depth, self.K, self.params["d_min"], self.params["d_max"],
-                                         int(self.params["min_pixels"]))
+            c = tracked_centroid_visible(
+                r.depth, self.K, self.pv["d_min"], self.pv["d_max"], int(self.pv["min_pixels"])
+            )
             if c is not None:
                 return c
         return tracked_centroid_bbox(T, self.mesh.vertices)
@@ -80,8 +91,9 @@ class DivergenceDetector(Stage):
         self.done.add(t)
         if len(self.done) > 64:
             self.done = set(sorted(self.done)[-32:])
-        c_vis, _ = visual_centroid(m.data, d.data, self.K, self.params["d_min"], self.params["d_max"],
-                                   int(self.params["min_pixels"]))
+        c_vis, _ = visual_centroid(
+            m.data, d.data, self.K, self.pv["d_min"], self.pv["d_max"], int(self.pv["min_pixels"])
+        )
         v = check(c_vis, self._centroid_tracked(p), self.threshold)
         msg = DivergenceCheck(v.visual, v.tracked, v.distance_m, v.threshold_m, v.diverged, v.valid, v.reason)
         return [Out("divergence", t, msg)]

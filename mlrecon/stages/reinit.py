@@ -10,7 +10,7 @@ import numpy as np
 from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
 from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, register_stage
 from mlrecon.track.global_search import global_search
-from mlrecon.track.probe_model import TimeBuffer, probe_mesh_from_context
+from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
 from mlrecon.track.view_model import cached_view_model
 
 
@@ -21,6 +21,10 @@ class GlobalReinit(Stage):
     translation from the masked depth, a short ICG refinement and a rendered mask/depth score. Emits exactly
     one pose per diverged check at the check's log time: the best pose, or missing when its score is under
     ``min_score``."""
+
+    @property
+    def pv(self) -> dict[str, Any]:
+        return param_values(self)
 
     inputs = {
         "divergence": InputPort(DivergenceCheck, "divergence checks (acts on diverged ones)"),
@@ -43,9 +47,9 @@ class GlobalReinit(Stage):
 
     def setup(self) -> None:
         self.mesh = probe_mesh_from_context(self.context)
-        n = int(self.params["n_points"])
+        n = int(self.pv["n_points"])
         self.vm = cached_view_model(
-            self.mesh, self.context.cache_dir, n_views=int(self.params["n_views"]), n_surface=n, n_contour=n
+            self.mesh, self.context.cache_dir, n_views=int(self.pv["n_views"]), n_surface=n, n_contour=n
         )
         self.K: np.ndarray | None = None
         self.masks = TimeBuffer(8)
@@ -58,13 +62,20 @@ class GlobalReinit(Stage):
         if self.K is None or not isinstance(m, Image) or not isinstance(d, Image):
             return Pose.missing()
         res = global_search(
-            self.vm, self.mesh, m.data, d.data, c.data if isinstance(c, Image) else None, self.K,
-            n_inplane=int(self.params["n_inplane"]), n_candidates=int(self.params["n_candidates"]),
-            n_refine=int(self.params["n_refine"]), d_min=float(self.params["d_min"]),
-            d_max=float(self.params["d_max"]),
+            self.vm,
+            self.mesh,
+            m.data,
+            d.data,
+            c.data if isinstance(c, Image) else None,
+            self.K,
+            n_inplane=int(self.pv["n_inplane"]),
+            n_candidates=int(self.pv["n_candidates"]),
+            n_refine=int(self.pv["n_refine"]),
+            d_min=float(self.pv["d_min"]),
+            d_max=float(self.pv["d_max"]),
         )
         self.last_score = res.score
-        if res.T is None or res.score < float(self.params["min_score"]):
+        if res.T is None or res.score < float(self.pv["min_score"]):
             return Pose.missing()
         return Pose(res.T)
 

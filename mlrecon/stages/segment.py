@@ -13,7 +13,7 @@ from mlrecon.render.rasterizer import render
 from mlrecon.runtime.messages import CameraInfo, Image
 from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, StageConfigError, register_stage
 from mlrecon.track.appearance import ReferenceAppearance, SegmentParams
-from mlrecon.track.probe_model import TimeBuffer, probe_mesh_from_context
+from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
 from mlrecon.track.view_model import view_pose
 
 # Default reference viewpoints (model frame, from the model centre towards the camera): the two sides of
@@ -61,6 +61,10 @@ class ReferenceSegmenter(Stage):
     online, gated by depth above the table plane (see :mod:`mlrecon.track.appearance`). Without reference
     files the K references are rendered from the probe mesh (``probe.mesh`` setting)."""
 
+    @property
+    def pv(self) -> dict[str, Any]:
+        return param_values(self)
+
     inputs = {
         "color": InputPort(Image, "RGB frames (rgb8)", cadence_hz=3.0),
         "depth": InputPort(Image, "depth (32FC1, metres), same log times as color"),
@@ -80,7 +84,7 @@ class ReferenceSegmenter(Stage):
     }
 
     def setup(self) -> None:
-        imgs, masks = self.params["reference_images"], self.params["reference_masks"]
+        imgs, masks = self.pv["reference_images"], self.pv["reference_masks"]
         mesh = probe_mesh_from_context(self.context)
         if len(imgs) != len(masks):
             raise StageConfigError(
@@ -99,11 +103,13 @@ class ReferenceSegmenter(Stage):
                     )
                 refs.append((img.astype(np.uint8), m))
         else:
-            refs = render_references(mesh, int(self.params["n_references"]))
+            refs = render_references(mesh, int(self.pv["n_references"]))
         p = SegmentParams(
-            prior=float(self.params["prior"]), min_height_m=float(self.params["min_height_m"]),
-            use_depth=bool(self.params["use_depth"]), d_min=float(self.params["d_min"]),
-            d_max=float(self.params["d_max"]),
+            prior=float(self.pv["prior"]),
+            min_height_m=float(self.pv["min_height_m"]),
+            use_depth=bool(self.pv["use_depth"]),
+            d_min=float(self.pv["d_min"]),
+            d_max=float(self.pv["d_max"]),
             object_size_m=float(np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0))),
         )
         try:
@@ -116,7 +122,7 @@ class ReferenceSegmenter(Stage):
 
     def segment(self, color: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """(H, W) uint8 0/255 mask of one frame."""
-        s = int(self.params["downsample"])
+        s = int(self.pv["downsample"])
         H, W = color.shape[:2]
         K = None
         if self.K is not None:

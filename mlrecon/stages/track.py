@@ -22,7 +22,7 @@ import numpy as np
 from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
 from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, StageConfigError, register_stage
 from mlrecon.track.icg import ICGConfig, ICGTracker
-from mlrecon.track.probe_model import TimeBuffer, probe_mesh_from_context
+from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
 from mlrecon.track.view_model import cached_view_model
 
 
@@ -45,7 +45,9 @@ class HeldPoses:
         out, keep = [], []
         for ti, p in self.pending:
             if cond(ti):
-                out.append(Out("tracked", ti, Pose.missing(p.frame_id) if as_missing and as_missing(ti) else p))
+                out.append(
+                    Out("tracked", ti, Pose.missing(p.frame_id) if as_missing and as_missing(ti) else p)
+                )
             else:
                 keep.append((ti, p))
         self.pending = keep
@@ -74,11 +76,17 @@ class HeldPoses:
 class TrackerStage(Stage):
     """Shared frame pairing and the hold/verdict/reinit protocol of the trackers."""
 
+    @property
+    def pv(self) -> dict[str, Any]:
+        return param_values(self)
+
     inputs = {
         "color": InputPort(Image, "RGB frames (rgb8)"),
         "depth": InputPort(Image, "depth frames (32FC1, metres), same log times as color"),
         "calibration": InputPort(CameraInfo, "camera intrinsics"),
-        "reinit": InputPort(Pose, "re-initialised pose T_C_P from reinit.global", optional=True, feedback=True),
+        "reinit": InputPort(
+            Pose, "re-initialised pose T_C_P from reinit.global", optional=True, feedback=True
+        ),
         "divergence": InputPort(DivergenceCheck, "divergence verdicts", optional=True, feedback=True),
     }
     outputs = {
@@ -95,7 +103,7 @@ class TrackerStage(Stage):
         self.size: tuple[int, int] | None = None
         self.colors = TimeBuffer(8)
         self.depths = TimeBuffer(8)
-        self.held = HeldPoses(int(self.params["max_hold_s"] * 1e9))
+        self.held = HeldPoses(int(self.pv["max_hold_s"] * 1e9))
         self.last_frame_t: int | None = None
 
     # subclasses implement these three
@@ -118,7 +126,7 @@ class TrackerStage(Stage):
         assert isinstance(c, Image) and isinstance(d, Image)
         pose = self.track_frame(t, c.data, d.data)
         out = [Out("raw", t, pose)]
-        if self.params["hold_for_checks"]:
+        if self.pv["hold_for_checks"]:
             out += self.held.add(t, pose)
         else:
             out.append(Out("tracked", t, pose))
@@ -139,7 +147,7 @@ class TrackerStage(Stage):
         if port == "divergence":
             if payload.diverged:
                 self.stop_tracking()
-            return self.held.verdict(t, bool(payload.diverged)) if self.params["hold_for_checks"] else []
+            return self.held.verdict(t, bool(payload.diverged)) if self.pv["hold_for_checks"] else []
         if port == "reinit":
             if payload.valid:
                 c, d = self.colors.get(t), self.depths.get(t)
@@ -148,7 +156,7 @@ class TrackerStage(Stage):
                     c.data if isinstance(c, Image) else None,
                     d.data if isinstance(d, Image) else None,
                 )
-            return self.held.reinit(t, payload) if self.params["hold_for_checks"] else []
+            return self.held.reinit(t, payload) if self.pv["hold_for_checks"] else []
         return []
 
     def finish(self) -> Iterable[Out]:
@@ -169,25 +177,28 @@ class ICGTrackStage(TrackerStage):
         "n_iterations": Param(int, 2, "Gauss-Newton iterations per pass", min=1),
         "use_region": Param(bool, True, "use the colour region term beside the depth term"),
         "depth_sigma_m": Param(float, 0.002, "depth measurement noise, metres", min=1e-5),
-        "occlusion_m": Param(float, 0.01, "measurement this far in front of the model = occluder, m", min=0.0),
-        "min_valid_fraction": Param(float, 0.3, "fraction of model points with depth support to stay valid",
-                                    min=0.0, max=1.0),
+        "occlusion_m": Param(
+            float, 0.01, "measurement this far in front of the model = occluder, m", min=0.0
+        ),
+        "min_valid_fraction": Param(
+            float, 0.3, "fraction of model points with depth support to stay valid", min=0.0, max=1.0
+        ),
     }
 
     def setup(self) -> None:
         super().setup()
         mesh = probe_mesh_from_context(self.context)
-        n = int(self.params["n_points"])
+        n = int(self.pv["n_points"])
         self.vm = cached_view_model(
-            mesh, self.context.cache_dir, n_views=int(self.params["n_views"]), n_surface=n, n_contour=n
+            mesh, self.context.cache_dir, n_views=int(self.pv["n_views"]), n_surface=n, n_contour=n
         )
         self.cfg = ICGConfig(
-            n_passes=int(self.params["n_passes"]),
-            n_iterations=int(self.params["n_iterations"]),
-            use_region=bool(self.params["use_region"]),
-            depth_sigma_m=float(self.params["depth_sigma_m"]),
-            occlusion_m=float(self.params["occlusion_m"]),
-            min_valid_fraction=float(self.params["min_valid_fraction"]),
+            n_passes=int(self.pv["n_passes"]),
+            n_iterations=int(self.pv["n_iterations"]),
+            use_region=bool(self.pv["use_region"]),
+            depth_sigma_m=float(self.pv["depth_sigma_m"]),
+            occlusion_m=float(self.pv["occlusion_m"]),
+            min_valid_fraction=float(self.pv["min_valid_fraction"]),
         )
         self.tracker: ICGTracker | None = None
 

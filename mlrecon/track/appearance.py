@@ -119,7 +119,9 @@ class ReferenceAppearance:
     """
 
     def __init__(
-        self, references: list[tuple[np.ndarray, np.ndarray]], params: SegmentParams | None = None,
+        self,
+        references: list[tuple[np.ndarray, np.ndarray]],
+        params: SegmentParams | None = None,
         seed: int = 0,
     ) -> None:
         if not references:

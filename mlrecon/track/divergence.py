@@ -45,9 +45,9 @@ def backproject_mask(
     m = np.asarray(mask)[::stride, ::stride] != 0
     d = np.asarray(depth, np.float64)[::stride, ::stride]
     valid = m & (d >= d_min) & (d <= d_max)
-    vs, us = np.nonzero(valid)
-    us = us.astype(np.float64) * stride
-    vs = vs.astype(np.float64) * stride
+    vi, ui = np.nonzero(valid)
+    us = ui.astype(np.float64) * stride
+    vs = vi.astype(np.float64) * stride
     z = d[valid]
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     return np.column_stack([(us - cx) / fx * z, (vs - cy) / fy * z, z])
@@ -78,7 +78,7 @@ def divergence_threshold(bbox_dims: np.ndarray, eta: float = 0.8, delta_0: float
 
 
 def tracked_centroid_bbox(T_C_M: np.ndarray, vertices: np.ndarray) -> np.ndarray:
-    """The model's axis-aligned bounding-box centre (model frame) mapped into the camera by ``T_C_M``, (3,)."""
+    """The model's bounding-box centre (model frame) mapped into the camera by ``T_C_M``, (3,)."""
     c = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
     return np.asarray(T_C_M[:3, :3] @ c + T_C_M[:3, 3], float)
 
@@ -114,11 +114,17 @@ def check(c_vis: np.ndarray | None, c_trk: np.ndarray | None, threshold_m: float
     """
     nan3 = np.full(3, np.nan)
     if c_vis is None:
-        return Verdict(nan3, nan3 if c_trk is None else c_trk, float("nan"), threshold_m, False, False,
-                       "probe not visible in the mask and depth")
+        return Verdict(
+            nan3,
+            nan3 if c_trk is None else c_trk,
+            float("nan"),
+            threshold_m,
+            False,
+            False,
+            "probe not visible in the mask and depth",
+        )
     if c_trk is None:
         return Verdict(c_vis, nan3, float("nan"), threshold_m, True, True, "tracker has no pose")
     d = float(np.linalg.norm(c_vis - c_trk))
     div = d > threshold_m
-    return Verdict(c_vis, c_trk, d, threshold_m, div, True,
-                   "centroids disagree" if div else "consistent")
+    return Verdict(c_vis, c_trk, d, threshold_m, div, True, "centroids disagree" if div else "consistent")

@@ -135,11 +135,17 @@ def coarse_scores(
 def render_score(
     mesh: Mesh, T: np.ndarray, mask: np.ndarray, depth: np.ndarray, K: np.ndarray, trunc_m: float = 0.01
 ) -> tuple[float, float, float]:
-    """(score, IoU, depth agreement) of pose ``T`` by rendering the mesh; score = IoU * depth agreement."""
+    """(score, IoU, depth agreement) of pose ``T`` by rendering the mesh; score = IoU * depth agreement.
+
+    Rendered pixels behind a nearer measurement (an occluder such as the hand, by more than ``trunc_m``)
+    are left out of the IoU, so that a correct pose of a partly hidden probe still scores high.
+    """
     H, W = mask.shape
     r = render(mesh, T, K, W, H)
-    inter = r.mask & mask
-    union = r.mask | mask
+    occluded = r.mask & (depth > 0) & (depth < r.depth - trunc_m)
+    vis = r.mask & ~occluded
+    inter = vis & mask
+    union = vis | mask
     iou = float(inter.sum()) / max(float(union.sum()), 1.0)
     both = inter & (depth > 0)
     if not np.any(both):
@@ -212,8 +218,13 @@ def global_search(
     P = P[np.abs(P[:, 2] - zmed) < extent]
     c = P.mean(axis=0)
     sub = ViewModel(
-        vm.directions[::view_stride], vm.surface_points[::view_stride], vm.surface_normals[::view_stride],
-        vm.contour_points[::view_stride], vm.contour_normals[::view_stride], vm.center, vm.bbox_dims,
+        vm.directions[::view_stride],
+        vm.surface_points[::view_stride],
+        vm.surface_normals[::view_stride],
+        vm.contour_points[::view_stride],
+        vm.contour_normals[::view_stride],
+        vm.center,
+        vm.bbox_dims,
         vm.visible_centroids[::view_stride],
     )
     R, views = hypotheses(sub, c, n_inplane)

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
 from mlrecon.geometry.transforms import invert
 from mlrecon.render.mesh import Mesh, load_stl, make_linear_probe, probe_frame_from_mesh
-from mlrecon.runtime.stage import StageConfigError, StageContext
+from mlrecon.runtime.stage import Stage, StageConfigError, StageContext
 
 
 def probe_mesh_in_P(path: str | Path | None) -> Mesh:
@@ -65,3 +66,8 @@ class TimeBuffer:
 def intrinsics(K: np.ndarray) -> tuple[float, float, float, float]:
     """(fx, fy, cx, cy) of a (3, 3) intrinsic matrix."""
     return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+
+
+def param_values(stage: Stage) -> dict[str, Any]:
+    """A stage's validated param values (``Stage.params`` is typed as the class's schema)."""
+    return cast(dict[str, Any], stage.params)

@@ -45,14 +45,20 @@ class TestScene:
     __test__ = False  # not a pytest class
 
     def __init__(
-        self, probe: Mesh | None = None, width: int = 640, height: int = 480, depth_noise_m: float = 0.001,
+        self,
+        probe: Mesh | None = None,
+        width: int = 640,
+        height: int = 480,
+        depth_noise_m: float = 0.001,
         hand: bool = True,
     ) -> None:
         self.probe = probe or make_linear_probe()
         self.width, self.height = width, height
         f = 0.5 * width / np.tan(np.radians(29.2))
         self.K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])
-        self.T_C_W = invert(look_at(np.array([0.05, -0.35, 0.40]), np.array([0, 0, 0.05]), np.array([0, 0, 1.0])))
+        self.T_C_W = invert(
+            look_at(np.array([0.05, -0.35, 0.40]), np.array([0, 0, 0.05]), np.array([0, 0, 1.0]))
+        )
         self.table = make_box((1.2, 1.2, 0.02), (0, 0, -0.01))
         self.phantom = make_box((0.28, 0.14, PHANTOM_TOP_M), (0, 0, PHANTOM_TOP_M / 2))
         vz = self.probe.vertices[:, 2]
@@ -63,7 +69,7 @@ class TestScene:
     def probe_pose_W(self, x: float, y: float, tilt: np.ndarray | None = None) -> np.ndarray:
         """T_W_P of the probe face at (x, y) on the phantom top, pointing down, tilted by rotation vector."""
         R = np.diag([1.0, -1.0, -1.0]) @ so3_exp(np.zeros(3) if tilt is None else np.asarray(tilt, float))
-        return make_T(R, [x, y, PHANTOM_TOP_M])
+        return make_T(R, np.array([x, y, PHANTOM_TOP_M]))
 
     def render(self, T_W_P: np.ndarray, rng: np.random.Generator, occluder: bool = False) -> Frame:
         """One frame with the probe at T_W_P; ``occluder`` puts a box between camera and probe."""

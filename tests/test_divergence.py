@@ -1,0 +1,123 @@
+"""The paper's divergence detector: centroids and threshold by hand, the verdicts, the detect.divergence
+stage on synthetic frames, and the tracker's hold / release protocol."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mlrecon.geometry.transforms import make_T
+from mlrecon.render.mesh import bounding_box_dims, make_linear_probe
+from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
+from mlrecon.runtime.stage import Out, StageContext
+from mlrecon.stages.detect import DivergenceDetector
+from mlrecon.stages.track import HeldPoses
+from mlrecon.track.divergence import check, divergence_threshold, tracked_centroid_bbox, visual_centroid
+from mlrecon.track.testscene import TestScene
+
+K = np.array([[500.0, 0, 4], [0, 500.0, 3], [0, 0, 1]])
+
+
+def test_visual_centroid_by_hand() -> None:
+    mask = np.zeros((7, 9), np.uint8)
+    depth = np.zeros((7, 9), np.float32)
+    mask[3, 4] = mask[3, 5] = mask[2, 4] = 255
+    depth[3, 4] = 0.5  # principal point -> (0, 0, 0.5)
+    depth[3, 5] = 1.0  # u - cx = 1 -> x = 1/500 * 1.0
+    depth[2, 4] = 5.0  # outside [d_min, d_max]: ignored
+    mask[0, 0] = 0
+    depth[0, 0] = 0.7  # outside the mask: ignored
+    c, n = visual_centroid(mask, depth, K, 0.1, 2.0, min_pixels=1)
+    assert n == 2
+    assert c == pytest.approx([(0 + 0.002) / 2, 0.0, 0.75])
+    assert visual_centroid(mask, depth, K, 0.1, 2.0, min_pixels=3)[0] is None
+
+
+def test_threshold_formula() -> None:
+    dims = np.array([0.05, 0.02, 0.15])
+    assert divergence_threshold(dims) == pytest.approx(np.linalg.norm(dims) / 2 * 0.8 + 0.030)
+    assert divergence_threshold(dims, eta=0.0, delta_0=0.01) == pytest.approx(0.01)
+
+
+def test_bbox_centroid_and_verdicts() -> None:
+    v = np.array([[0, 0, 0], [0.02, 0.04, -0.1]])
+    T = make_T(np.eye(3), [0.1, 0, 0.5])
+    assert tracked_centroid_bbox(T, v) == pytest.approx([0.11, 0.02, 0.45])
+    ok = check(np.zeros(3), np.array([0.05, 0, 0]), 0.09)
+    assert ok.valid and not ok.diverged and ok.distance_m == pytest.approx(0.05)
+    bad = check(np.zeros(3), np.array([0.1, 0, 0]), 0.09)
+    assert bad.diverged
+    hidden = check(None, np.zeros(3), 0.09)
+    assert not hidden.valid and not hidden.diverged
+    untracked = check(np.zeros(3), None, 0.09)
+    assert untracked.diverged and untracked.valid
+
+
+def _detector(tmp_path: Path, mode: str = "visible") -> DivergenceDetector:
+    params = {k: p.default for k, p in DivergenceDetector.params.items()}
+    params["tracked_centroid"] = mode
+    st = DivergenceDetector(params, StageContext("detect", np.random.default_rng(0), cache_dir=tmp_path))
+    st.setup()
+    return st
+
+
+@pytest.mark.parametrize("mode", ["visible", "bbox"])
+def test_detector_stage(tmp_path: Path, mode: str) -> None:
+    rng = np.random.default_rng(0)
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.0), rng)
+    st = _detector(tmp_path, mode)
+    assert st.threshold == pytest.approx(divergence_threshold(bounding_box_dims(make_linear_probe())))
+    st.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
+    mask = Image(f.mask.astype(np.uint8) * 255, "mono8")
+
+    def run(t: int, pose: Pose, m: Image = mask) -> DivergenceCheck:
+        out = list(st.process("depth", t, Image(f.depth, "32FC1")))
+        out += list(st.process("pose", t, pose))
+        assert not out  # waits for the mask
+        out = list(st.process("mask", t, m))
+        assert len(out) == 1 and out[0].port == "divergence" and out[0].log_time_ns == t
+        return out[0].payload
+
+    good = run(1, Pose(f.T_C_P))
+    assert good.valid and not good.diverged
+    limit = 0.012 if mode == "visible" else 0.05  # the visible-surface centroid matches c_vis closely
+    assert good.distance_m < limit
+    far = f.T_C_P.copy()
+    far[:3, 3] += [0.12, 0.0, 0.0]
+    assert run(2, Pose(far)).diverged
+    assert run(3, Pose.missing()).diverged
+    hidden = run(4, Pose(f.T_C_P), Image(np.zeros_like(mask.data), "mono8"))
+    assert not hidden.valid and not hidden.diverged
+
+
+def _times(outs: list[Out]) -> list[tuple[int, bool]]:
+    return [(o.log_time_ns, o.payload.valid) for o in outs]
+
+
+def test_held_poses_protocol() -> None:
+    h = HeldPoses(max_hold_ns=10**9)
+    T = np.eye(4)
+    for t in range(1, 5):
+        assert h.add(t, Pose(T)) == []
+    # consistent check at t=2: releases 1, 2 as they are
+    assert _times(h.verdict(2, diverged=False)) == [(1, True), (2, True)]
+    # divergence at t=4: 3 released missing, 4 waits for the reinit
+    assert _times(h.verdict(4, diverged=True)) == [(3, False)]
+    assert h.add(5, Pose(T)) == []
+    out = h.reinit(4, Pose(T))
+    assert _times(out) == [(4, True)]
+    # a failed reinit is released as missing
+    h.add(6, Pose(T))
+    assert _times(h.verdict(6, diverged=True)) == [(5, False)]
+    assert _times(h.reinit(6, Pose.missing())) == [(6, False)]
+    assert h.flush() == []
+
+
+def test_held_poses_release_after_max_hold() -> None:
+    h = HeldPoses(max_hold_ns=100)
+    assert h.add(0, Pose(np.eye(4))) == []
+    assert _times(h.add(150, Pose(np.eye(4)))) == [(0, True)]
+    assert _times(h.flush()) == [(150, True)]

@@ -1,0 +1,75 @@
+"""Global pose search and the reinit.global stage."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mlrecon.geometry.transforms import rotation_angle
+from mlrecon.render.mesh import make_linear_probe
+from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
+from mlrecon.runtime.stage import StageContext
+from mlrecon.stages.reinit import GlobalReinit
+from mlrecon.track.global_search import global_search, hypotheses
+from mlrecon.track.testscene import TestScene
+from mlrecon.track.view_model import cached_view_model
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("cache")
+
+
+def test_hypotheses_look_along_the_ray(cache: Path) -> None:
+    vm = cached_view_model(make_linear_probe(), cache, n_views=500)
+    ray = np.array([0.1, -0.2, 1.0])
+    R, views = hypotheses(vm, ray, 4)
+    assert R.shape == (2000, 3, 3) and np.allclose(np.linalg.det(R), 1)
+    # each hypothesis shows its view direction to the camera: R d_view points back along the ray
+    d = np.einsum("nij,nj->ni", R, vm.directions[views])
+    assert np.allclose(d @ (ray / np.linalg.norm(ray)), -1, atol=1e-9)
+
+
+def test_search_finds_the_pose(cache: Path) -> None:
+    vm = cached_view_model(make_linear_probe(), cache, n_views=500)
+    sc = TestScene()
+    rng = np.random.default_rng(5)
+    ok = 0
+    for x, tilt in ((-0.04, [0.2, 0.1, 0.5]), (0.05, [-0.1, 0.25, -1.2]), (0.0, [0.0, 0.3, 2.5])):
+        f = sc.render(sc.probe_pose_W(x, 0.0, np.array(tilt)), rng)
+        t0 = time.perf_counter()
+        res = global_search(vm, sc.probe, f.mask, f.depth, f.color, sc.K)
+        assert time.perf_counter() - t0 < 10.0
+        assert res.T is not None
+        e = np.linalg.norm(res.T[:3, 3] - f.T_C_P[:3, 3])
+        a = np.degrees(rotation_angle(res.T[:3, :3].T @ f.T_C_P[:3, :3]))
+        ok += int(e < 0.005 and a < 5.0 and res.score > 0.6)
+    assert ok >= 2
+
+
+def test_stage_emits_one_pose_per_divergence(cache: Path) -> None:
+    p = {k: v.default for k, v in GlobalReinit.params.items()}
+    st = GlobalReinit(p, StageContext("reinit", np.random.default_rng(0), cache_dir=cache))
+    st.setup()
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.1, 0.2, 0.3])), np.random.default_rng(0))
+    st.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
+    for t in (1, 2):
+        st.process("color", t, Image(f.color, "rgb8"))
+        st.process("depth", t, Image(f.depth, "32FC1"))
+    st.process("mask", 1, Image(f.mask.astype(np.uint8) * 255, "mono8"))
+    st.process("mask", 2, Image(np.zeros(f.mask.shape, np.uint8), "mono8"))
+    chk = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True)
+    assert list(st.process("divergence", 1, DivergenceCheck(np.zeros(3), np.zeros(3), 0.0, 0.1, False))) == []
+    out = list(st.process("divergence", 1, chk))
+    assert len(out) == 1 and out[0].log_time_ns == 1 and isinstance(out[0].payload, Pose)
+    assert out[0].payload.valid
+    assert np.linalg.norm(out[0].payload.T[:3, 3] - f.T_C_P[:3, 3]) < 0.01
+    # an empty mask: a missing pose, no exception
+    out2 = list(st.process("divergence", 2, chk))
+    assert len(out2) == 1 and not out2[0].payload.valid
+    # a check with no frame buffered at its time
+    assert not list(st.process("divergence", 99, chk))[0].payload.valid

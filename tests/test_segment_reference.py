@@ -1,0 +1,101 @@
+"""segment.reference: the appearance model on synthetic frames, the stage's frame pairing and its
+configuration errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mlrecon.render.mesh import make_linear_probe
+from mlrecon.runtime.messages import CameraInfo, Image
+from mlrecon.runtime.stage import StageConfigError, StageContext
+from mlrecon.stages.segment import ReferenceSegmenter, render_references
+from mlrecon.track.appearance import ReferenceAppearance, SegmentParams, color_features, fit_plane_ransac
+from mlrecon.track.testscene import TestScene
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum()) / max(float((a | b).sum()), 1.0)
+
+
+def test_color_features_ignore_brightness_within_a_bin() -> None:
+    a = color_features(np.array([[100, 50, 50]], np.uint8))
+    b = color_features(np.array([[104, 52, 52]], np.uint8))
+    c = color_features(np.array([[50, 100, 50]], np.uint8))
+    assert a[0] == b[0] and a[0] != c[0]
+
+
+def test_plane_fit() -> None:
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.2, 0.2, (500, 2))
+    P = np.column_stack([xy, 0.6 + 0.1 * xy[:, 0]])
+    P[:50, 2] -= 0.05  # outliers nearer the camera
+    n, d = fit_plane_ransac(P, rng)  # type: ignore[misc]
+    assert abs(n @ np.array([-0.1, 0, 1]) / np.linalg.norm([-0.1, 0, 1])) == pytest.approx(1, abs=1e-6)
+    assert d < 0  # normal towards the camera
+
+
+def test_segments_the_probe_beside_the_hand() -> None:
+    rng = np.random.default_rng(0)
+    sc = TestScene()
+    model = ReferenceAppearance(render_references(sc.probe), SegmentParams(object_size_m=0.17))
+    ious = []
+    for x in (-0.06, 0.0, 0.05):
+        f = sc.render(sc.probe_pose_W(x, 0.01, np.array([0.1, 0.2, 0.0])), rng)
+        m = model.segment(f.color, f.depth, sc.K)
+        ious.append(_iou(m, f.mask))
+    assert min(ious) > 0.6, ious
+    # with no probe in view the mask is (nearly) empty
+    empty = TestScene(hand=False)
+    g = empty.render(empty.probe_pose_W(0.0, 0.0) @ np.diag([1, 1, 1, 1.0]), rng)
+    g_color = g.color.copy()
+    g_color[g.mask] = (200, 190, 170)
+    g_depth = g.depth.copy()
+    g_depth[g.mask] = 0
+    assert model.segment(g_color, g_depth, sc.K).sum() < 0.2 * f.mask.sum()
+
+
+def _stage(tmp_path: Path, **params: object) -> ReferenceSegmenter:
+    p = {k: v.default for k, v in ReferenceSegmenter.params.items()}
+    p.update(params)
+    st = ReferenceSegmenter(
+        p, StageContext("segment", np.random.default_rng(0), base_dir=tmp_path, cache_dir=tmp_path)
+    )
+    st.setup()
+    return st
+
+
+def test_stage_pairs_color_and_depth_in_either_order(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.0), rng)
+    st = _stage(tmp_path)
+    st.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
+    assert list(st.process("color", 10, Image(f.color, "rgb8"))) == []
+    out = list(st.process("depth", 10, Image(f.depth, "32FC1")))
+    assert len(out) == 1 and out[0].port == "mask" and out[0].log_time_ns == 10
+    m = out[0].payload
+    assert m.encoding == "mono8" and m.data.shape == f.mask.shape and set(np.unique(m.data)) <= {0, 255}
+    assert _iou(m.data > 0, f.mask) > 0.6
+    assert list(st.process("depth", 20, Image(f.depth, "32FC1"))) == []
+    assert len(list(st.process("color", 20, Image(f.color, "rgb8")))) == 1
+
+
+def test_reference_files(tmp_path: Path) -> None:
+    refs = render_references(make_linear_probe())
+    for i, (img, m) in enumerate(refs):
+        np.save(tmp_path / f"ref{i}.npy", img)
+        np.save(tmp_path / f"mask{i}.npy", m)
+    st = _stage(
+        tmp_path, reference_images=["ref0.npy", "ref1.npy"], reference_masks=["mask0.npy", "mask1.npy"]
+    )
+    assert st.model.h_fg.sum() == pytest.approx(1.0)
+    with pytest.raises(StageConfigError, match="reference_masks"):
+        _stage(tmp_path, reference_images=["ref0.npy"], reference_masks=[])
+    with pytest.raises(StageConfigError, match="nope.npy"):
+        _stage(tmp_path, reference_images=["nope.npy"], reference_masks=["mask0.npy"])
+    np.save(tmp_path / "empty.npy", np.zeros_like(refs[0][1]))
+    with pytest.raises(StageConfigError, match="empty"):
+        _stage(tmp_path, reference_images=["ref0.npy"], reference_masks=["empty.npy"])
