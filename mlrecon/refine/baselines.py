@@ -102,7 +102,8 @@ def median_filter(T: np.ndarray, valid: np.ndarray, window: int = 15) -> np.ndar
 
 @dataclasses.dataclass
 class KalmanParams:
-    """Constant-velocity Kalman filter noise levels.
+    """Constant-velocity Kalman filter noise levels (defaults tuned for APE / ARE on simulated free scans
+    of the training distribution, not on the benchmark's held-out trials).
 
     Attributes
     ----------
@@ -118,8 +119,8 @@ class KalmanParams:
 
     meas_pos_m: float = 1.5e-3
     meas_rot_rad: float = float(np.deg2rad(0.5))
-    accel_m_s2: float = 0.3
-    ang_accel_rad_s2: float = 3.0
+    accel_m_s2: float = 0.03
+    ang_accel_rad_s2: float = 0.3
 
 
 class ConstantVelocityKalman:
@@ -196,7 +197,7 @@ def kalman_filter(
 
 @dataclasses.dataclass
 class OneEuroParams:
-    """One Euro filter settings (Casiez et al. 2012).
+    """One Euro filter settings (Casiez et al. 2012); defaults tuned like :class:`KalmanParams`.
 
     Attributes
     ----------
@@ -210,9 +211,9 @@ class OneEuroParams:
         Cutoff of the speed estimate, Hz.
     """
 
-    min_cutoff_hz: float = 1.0
-    beta_pos: float = 20.0
-    beta_rot: float = 2.0
+    min_cutoff_hz: float = 4.0
+    beta_pos: float = 100.0
+    beta_rot: float = 10.0
     d_cutoff_hz: float = 1.0
 
 

@@ -70,7 +70,7 @@ class TrackerErrorModel:
     bias_rot_rad: float = np.deg2rad(0.25)
     bias_tau_s: tuple[float, float] = (2.0, 8.0)
     spike_rate_hz: float = 0.12
-    spike_frames: tuple[int, int] = (2, 10)
+    spike_frames: tuple[int, int] = (1, 6)
     spike_m: tuple[float, float] = (0.006, 0.035)
     spike_rad: tuple[float, float] = (np.deg2rad(1.0), np.deg2rad(3.5))
     gap_rate_hz: float = 0.03

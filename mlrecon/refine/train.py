@@ -53,9 +53,9 @@ class TrainConfig:
     """
 
     seed: int = 0
-    epochs: int = 240
+    epochs: int = 300
     n_scans: int = 243
-    window: int = 384
+    window: int = 256
     batch: int = 32
     lr: float = 1e-3
     weight_decay: float = 1e-2

@@ -9,6 +9,7 @@ wander). Positions are metres in the camera frame, poses T_C_P (N, 4, 4).
 from __future__ import annotations
 
 import numpy as np
+from scipy.ndimage import gaussian_filter1d
 
 from mlrecon.geometry.transforms import make_T, so3_exp
 
@@ -50,22 +51,27 @@ def _path(mode: str, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         p[:, 0] = r * np.cos(ang) - r0
         p[:, 1] = r * np.sin(ang)
     elif mode == "free":
-        # Piecewise mix of the three motions, joined end to end.
+        # Two to four of the other motions joined end to end, each at least a tenth of the scan, at a
+        # realistic scale for its duration (a full sweep takes about 20 s).
         n_seg = int(rng.integers(2, 5))
-        cuts = np.sort(rng.uniform(0, 1, n_seg - 1))
-        edges = np.concatenate([[0.0], cuts, [1.0]])
+        frac = rng.uniform(1.0, 3.0, n_seg)
+        edges = np.concatenate([[0.0], np.cumsum(frac / frac.sum())])
+        edges[-1] = 1.0
         offset = np.zeros(3)
         for a, b in zip(edges[:-1], edges[1:], strict=True):
             sel = (s >= a) & (s <= b)
-            if not np.any(sel):
+            if np.count_nonzero(sel) < 2:
                 continue
-            sub = rng.choice(["linear", "back-and-forth", "spiral"])
-            seg = _path(str(sub), t[sel], rng)
+            sub = str(rng.choice(["linear", "back-and-forth", "spiral"]))
+            seg = _path(sub, t[sel], rng) * min(1.0, (b - a) * T / 20.0)
             yaw = rng.uniform(-np.pi, np.pi)
             c, sn = np.cos(yaw), np.sin(yaw)
             seg = seg @ np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1]]).T
             p[sel] = seg - seg[0] + offset
             offset = p[sel][-1]
+        # Round off the joins (a hand does not turn in one frame): Gaussian smoothing, sigma 0.3 s.
+        dt = T / max(t.size - 1, 1)
+        p = gaussian_filter1d(p, sigma=0.3 / dt, axis=0, mode="nearest")
     else:
         raise ValueError(f"unknown trajectory mode {mode!r}; expected one of {', '.join(MODES)}")
     # Slow freehand wander on top of the nominal path.
