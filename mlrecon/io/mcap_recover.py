@@ -22,7 +22,6 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import heapq
-import io
 import struct
 import warnings
 import zlib
@@ -198,44 +197,49 @@ class ReadReport:
         warnings.warn(text, RecordingWarning, stacklevel=3)
 
 
-def _decompress(compression: str, data: bytes, size: int, limit: int) -> bytes:
-    """Decompress one chunk's records, never producing more than ``size`` bytes (raises Corrupt)."""
+def _decompress(compression: str, data: bytes | memoryview, size: int, limit: int) -> bytes:
+    """Decompress one chunk's records into exactly ``size`` bytes (raises Corrupt otherwise).
+
+    Output is produced in pieces of at most 16 MiB, so a damaged size field or a damaged stream can never
+    make this allocate more than the data really holds (plus one piece).
+    """
     if size > limit:
         raise Corrupt(f"chunk declares {size} uncompressed bytes, over the {limit}-byte limit")
     if compression == "":
         if len(data) != size:
             raise Corrupt(f"uncompressed chunk holds {len(data)} bytes, declares {size}")
-        return data
-    out = bytearray()
+        return bytes(data)
+    pieces: list[bytes] = []
+    got = 0
     try:
         if compression == "zstd":
-            with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data), read_across_frames=True) as r:
-                while len(out) <= size:
-                    piece = r.read(min(_DECOMPRESS_PIECE, size + 1 - len(out)))
+            with zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True) as r:
+                while got <= size:
+                    piece = r.read(min(_DECOMPRESS_PIECE, size + 1 - got))
                     if not piece:
                         break
-                    out += piece
+                    pieces.append(piece)
+                    got += len(piece)
         elif compression == "lz4":
             d = lz4.frame.LZ4FrameDecompressor()
-            pos = 0
-            while len(out) <= size and not d.eof and pos < len(data):
-                step = data[pos : pos + _DECOMPRESS_PIECE]
-                pos += len(step)
-                out += d.decompress(step, max_length=size + 1 - len(out))
-                while d.needs_input is False and not d.eof and len(out) <= size:
-                    more = d.decompress(b"", max_length=size + 1 - len(out))
-                    if not more:
-                        break
-                    out += more
+            # lz4 is ~10x slower when max_length is within a few kB of the output size: ask for twice as much
+            step = min(_DECOMPRESS_PIECE, 2 * size + 65536)
+            piece = d.decompress(data, max_length=step)
+            while piece:
+                pieces.append(piece)
+                got += len(piece)
+                if d.eof or got > size:
+                    break
+                piece = d.decompress(b"", max_length=step)
         else:
             raise Corrupt(f"unknown chunk compression {compression!r}")
     except Corrupt:
         raise
     except Exception as e:  # zstandard.ZstdError, RuntimeError from lz4: both mean bad compressed bytes
         raise Corrupt(f"{compression} data does not decompress ({e})") from None
-    if len(out) != size:
-        raise Corrupt(f"chunk decompresses to {len(out)} bytes, declares {size}")
-    return bytes(out)
+    if got != size:
+        raise Corrupt(f"chunk decompresses to {got} bytes, declares {size}")
+    return pieces[0] if len(pieces) == 1 else b"".join(pieces)
 
 
 def _parse_schema(c: _Cursor) -> _Schema:
@@ -588,11 +592,15 @@ class McapSource:
         op, declared = _REC_HEAD.unpack(f.read(9))
         if op != OP_CHUNK or declared != length:
             raise Corrupt("no chunk record at the indexed offset")
-        c = _Cursor(f.read(length))
-        t0, t1, usize, crc = c.u64(), c.u64(), c.u64(), c.u32()
+        head = f.read(min(length, _CHUNK_FIXED.size + 4 + 64))
+        t0, t1, usize, crc = _CHUNK_FIXED.unpack_from(head)
+        c = _Cursor(head, _CHUNK_FIXED.size)
         comp = c.string()
-        data = c.take(c.u64())
-        records = _decompress(comp, data, usize, self.max_chunk_bytes)
+        n = c.u64()
+        if c.pos + n != length:
+            raise Corrupt("chunk records do not fill the chunk record")
+        f.seek(pos + 9 + c.pos)
+        records = _decompress(comp, f.read(n), usize, self.max_chunk_bytes)
         if self.validate_crcs and crc and zlib.crc32(records) != crc:
             raise Corrupt("chunk CRC mismatch")
         return t0, t1, records
