@@ -32,7 +32,6 @@ from google.protobuf import descriptor_pb2
 from mcap.data_stream import RecordBuilder
 from mcap.records import (
     Channel,
-    Chunk,
     ChunkIndex,
     DataEnd,
     Footer,
@@ -316,27 +315,35 @@ class Recorder:
         c = self._chunk
         if c.count == 0:
             return
-        records = b"".join(c.parts)
+        # Compress and checksum part by part: no joined copy of the chunk is ever made.
+        usize = c.size
+        crc = 0
+        for part in c.parts:
+            crc = zlib.crc32(part, crc)
         if self._compression == "zstd":
             assert self._zstd is not None
-            comp_name, payload = "zstd", self._zstd.compress(records)
+            cobj = self._zstd.compressobj(size=usize)
+            payload = [cobj.compress(part) for part in c.parts]
+            payload.append(cobj.flush())
+            comp_name = "zstd"
         elif self._compression == "lz4":
-            comp_name, payload = "lz4", lz4.frame.compress(records)
+            lzc = lz4.frame.LZ4FrameCompressor()
+            payload = [lzc.begin(usize)] + [lzc.compress(part) for part in c.parts] + [lzc.flush()]
+            comp_name = "lz4"
         else:
-            comp_name, payload = "", records
-        chunk = Chunk(
-            compression=comp_name,
-            data=payload,
-            message_start_time=c.start_ns,
-            message_end_time=c.end_ns,
-            uncompressed_crc=zlib.crc32(records),
-            uncompressed_size=len(records),
-        )
-        rb = RecordBuilder()
-        chunk.write(rb)
-        chunk_bytes = rb.end()
+            payload, comp_name = c.parts, ""
+        psize = sum(len(p) for p in payload)
+        # The chunk record written field by field (the bytes of mcap.records.Chunk.write).
+        comp = comp_name.encode()
+        length = 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + psize
+        head = struct.pack("<BQQQQI", 0x06, length, c.start_ns, c.end_ns, usize, crc)
+        head += struct.pack("<I", len(comp)) + comp + struct.pack("<Q", psize)
         chunk_offset = self._pos
-        self._emit(chunk_bytes)
+        self._emit(head)
+        for piece in payload:
+            if piece:
+                self._emit(piece)
+        chunk_length = len(head) + psize
         index_start = self._pos
         offsets: dict[int, int] = {}
         rb = RecordBuilder()
@@ -350,12 +357,12 @@ class Recorder:
                 message_start_time=c.start_ns,
                 message_end_time=c.end_ns,
                 chunk_start_offset=chunk_offset,
-                chunk_length=len(chunk_bytes),
+                chunk_length=chunk_length,
                 message_index_offsets=offsets,
                 message_index_length=len(index_bytes),
                 compression=comp_name,
-                compressed_size=len(payload),
-                uncompressed_size=len(records),
+                compressed_size=psize,
+                uncompressed_size=usize,
             )
         )
         self._chunk = _OpenChunk()
