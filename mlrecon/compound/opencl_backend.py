@@ -18,7 +18,7 @@ import numpy as np
 from mlrecon.compound.grid import Grid
 from mlrecon.errors import UserError
 
-CHUNK = 32
+CHUNK = 64
 _KERNELS = (
     "nn_mean",
     "nn_max",
@@ -62,6 +62,30 @@ def _program(pixel_type: str) -> Any:
     ctx, _ = _context()
     src = resources.files("mlrecon.kernels").joinpath("compound.cl").read_text()
     return cl.Program(ctx, src).build(options=[f"-DPIXEL_T={pixel_type}", f"-DCHUNK={CHUNK}"])
+
+
+def segments(pixel_index: np.ndarray, width: int, chunk: int = CHUNK) -> np.ndarray:
+    """Split ascending flat pixel indices into row runs of at most ``chunk`` consecutive pixels.
+
+    Returns
+    -------
+    ndarray
+        (S, 4) int32 rows ``(v, u0, length, k0)``: image row, first column, run length and the paste ordinal
+        (position in ``pixel_index``) of the run's first pixel.
+    """
+    p = np.asarray(pixel_index, np.int64)
+    if p.size == 0:
+        return np.zeros((0, 4), np.int32)
+    v, u = p // width, p % width
+    new = np.ones(p.size, bool)
+    new[1:] = (np.diff(p) != 1) | (v[1:] != v[:-1])
+    run_id = np.cumsum(new) - 1
+    run_start = np.flatnonzero(new)
+    pos_in_run = np.arange(p.size) - run_start[run_id]
+    first = new | (pos_in_run % chunk == 0)
+    starts = np.flatnonzero(first)
+    lengths = np.diff(np.r_[starts, p.size])
+    return np.stack([v[starts], u[starts], lengths, starts], axis=1).astype(np.int32)
 
 
 def device_name() -> str:
@@ -110,10 +134,11 @@ class OpenCLAccumulator:
         thr = settings.pixel_rejection_threshold
         self.reject = np.uint32(0 if thr is None else max(0, int(np.ceil(thr))))
         self.n_pix = int(pixel_index.size)
-        self.n_chunks = (self.n_pix + CHUNK - 1) // CHUNK
+        segs = segments(pixel_index, self.width)
+        self.n_chunks = int(segs.shape[0])
         mf = cl.mem_flags
         self.pix_buf = cl.Buffer(
-            self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(pixel_index, np.int32)
+            self.ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(segs)
         )
         n = grid.n_voxels
         self.count = self._zeros(n, np.uint32)

@@ -7,9 +7,11 @@
 // compare-and-swap adds for the trilinear mean (within float rounding of the reference), atomic_max on
 // order stamps for LATEST (the last hit in paste order wins, as in the reference).
 //
-// Work decomposition: get_global_id(0) = chunk of CHUNK consecutive pasted pixels (pixel_index order, i.e.
-// row-major), get_global_id(1) = frame within the batch. Consecutive pixels of a row mostly land in the same
-// voxel, so nearest-voxel kernels merge runs locally and issue one atomic per run.
+// Work decomposition: get_global_id(0) = segment, a run of at most CHUNK consecutive pasted pixels of one
+// image row (segs[4*s..]: row v, first column u0, length, paste ordinal of its first pixel), get_global_id(1)
+// = frame within the batch. Positions advance by the u step along the run (exact integer arithmetic, no
+// division). Consecutive pixels of a row mostly land in the same voxel, so nearest-voxel kernels merge runs
+// locally and issue one atomic per run.
 //
 // Build options: -DPIXEL_T=uchar|ushort -DCHUNK=n
 
@@ -23,36 +25,41 @@
 #define CHUNK 32
 #endif
 
+// Segment c: row v, columns u0 .. u0 + len - 1, paste ordinals k0 .. k1 - 1; row = flat index of (0, v) + u0.
+#define SEGMENT_SETUP \
+    int v = segs[4 * c], u0 = segs[4 * c + 1], k0 = segs[4 * c + 3], k1 = k0 + segs[4 * c + 2]; \
+    int row = v * width + u0;
+
+// Fixed-point position of the segment's first pixel, then step along u (exact: integer adds).
+#define NN_START \
+    __global const long* m = mats + 9 * f; \
+    long px = m[0] * u0 + m[1] * v + m[2], py = m[3] * u0 + m[4] * v + m[5], pz = m[6] * u0 + m[7] * v + m[8]; \
+    const long sx = m[0], sy = m[3], sz = m[6];
+#define NN_VOXEL(vox) \
+    long vox; { long ix = px >> FIXED_SHIFT, iy = py >> FIXED_SHIFT, iz = pz >> FIXED_SHIFT; \
+      vox = (ix < 0 || ix >= nx || iy < 0 || iy >= ny || iz < 0 || iz >= nz) ? -1 : (iz * ny + iy) * (long)nx + ix; } \
+    px += sx; py += sy; pz += sz;
+
 #define FIXED_SHIFT 32
 #define HALF_FIXED ((long)1 << 31)
 #define FRAC_MASK (((long)1 << 32) - 1)
 
-// Flat voxel index of pixel (u, v) of frame f, or -1 outside the grid.
-inline long nn_voxel(__global const long* mats, int f, int u, int v, int nx, int ny, int nz) {
-    __global const long* m = mats + 9 * f;
-    long px = m[0] * u + m[1] * v + m[2];
-    long py = m[3] * u + m[4] * v + m[5];
-    long pz = m[6] * u + m[7] * v + m[8];
-    long ix = px >> FIXED_SHIFT, iy = py >> FIXED_SHIFT, iz = pz >> FIXED_SHIFT;
-    if (ix < 0 || ix >= nx || iy < 0 || iy >= ny || iz < 0 || iz >= nz) return -1;
-    return (iz * ny + iy) * (long)nx + ix;
-}
-
 // Nearest voxel, MEAN: integer sums and counts (exact, order independent).
-__kernel void nn_mean(__global const PIXEL_T* frames, __global const int* pixel_index, const int n_pix,
+__kernel void nn_mean(__global const PIXEL_T* frames, __global const int* segs, const int n_pix,
                       const int width, const int frame_stride, __global const long* mats,
                       const int nx, const int ny, const int nz,
                       __global uint* sum, __global uint* count, const uint reject_below) {
     int c = get_global_id(0), f = get_global_id(1);
-    int k0 = c * CHUNK, k1 = min(k0 + CHUNK, n_pix);
+    SEGMENT_SETUP
+    NN_START
     __global const PIXEL_T* fr = frames + (long)f * frame_stride;
     long cur = -1;
     uint acc_s = 0, acc_n = 0;
     for (int k = k0; k < k1; ++k) {
-        int p = pixel_index[k];
+        int p = row + k - k0;
         uint val = (uint)fr[p];
-        if (val < reject_below) continue;
-        long vox = nn_voxel(mats, f, p % width, p / width, nx, ny, nz);
+        if (val < reject_below) { px += sx; py += sy; pz += sz; continue; }
+        NN_VOXEL(vox)
         if (vox != cur) {
             if (cur >= 0) { atomic_add(sum + cur, acc_s); atomic_add(count + cur, acc_n); }
             cur = vox; acc_s = 0; acc_n = 0;
@@ -63,20 +70,21 @@ __kernel void nn_mean(__global const PIXEL_T* frames, __global const int* pixel_
 }
 
 // Nearest voxel, MAXIMUM: atomic_max of values (exact), hit counts.
-__kernel void nn_max(__global const PIXEL_T* frames, __global const int* pixel_index, const int n_pix,
+__kernel void nn_max(__global const PIXEL_T* frames, __global const int* segs, const int n_pix,
                      const int width, const int frame_stride, __global const long* mats,
                      const int nx, const int ny, const int nz,
                      __global uint* value, __global uint* count, const uint reject_below) {
     int c = get_global_id(0), f = get_global_id(1);
-    int k0 = c * CHUNK, k1 = min(k0 + CHUNK, n_pix);
+    SEGMENT_SETUP
+    NN_START
     __global const PIXEL_T* fr = frames + (long)f * frame_stride;
     long cur = -1;
     uint acc_m = 0, acc_n = 0;
     for (int k = k0; k < k1; ++k) {
-        int p = pixel_index[k];
+        int p = row + k - k0;
         uint val = (uint)fr[p];
-        if (val < reject_below) continue;
-        long vox = nn_voxel(mats, f, p % width, p / width, nx, ny, nz);
+        if (val < reject_below) { px += sx; py += sy; pz += sz; continue; }
+        NN_VOXEL(vox)
         if (vox != cur) {
             if (cur >= 0) { atomic_max(value + cur, acc_m); atomic_add(count + cur, acc_n); }
             cur = vox; acc_m = 0; acc_n = 0;
@@ -87,20 +95,21 @@ __kernel void nn_max(__global const PIXEL_T* frames, __global const int* pixel_i
 }
 
 // Nearest voxel, LATEST, pass 1: stamp each voxel with the largest paste-order key that hits it.
-__kernel void nn_latest_stamp(__global const PIXEL_T* frames, __global const int* pixel_index, const int n_pix,
+__kernel void nn_latest_stamp(__global const PIXEL_T* frames, __global const int* segs, const int n_pix,
                               const int width, const int frame_stride, __global const long* mats,
                               const int nx, const int ny, const int nz,
                               __global uint* stamp, __global uint* count, const uint reject_below,
                               const uint base) {
     int c = get_global_id(0), f = get_global_id(1);
-    int k0 = c * CHUNK, k1 = min(k0 + CHUNK, n_pix);
+    SEGMENT_SETUP
+    NN_START
     __global const PIXEL_T* fr = frames + (long)f * frame_stride;
     long cur = -1;
     uint key_max = 0, acc_n = 0;
     for (int k = k0; k < k1; ++k) {
-        int p = pixel_index[k];
-        if ((uint)fr[p] < reject_below) continue;
-        long vox = nn_voxel(mats, f, p % width, p / width, nx, ny, nz);
+        int p = row + k - k0;
+        if ((uint)fr[p] < reject_below) { px += sx; py += sy; pz += sz; continue; }
+        NN_VOXEL(vox)
         if (vox != cur) {
             if (cur >= 0) { atomic_max(stamp + cur, key_max); atomic_add(count + cur, acc_n); }
             cur = vox; key_max = 0; acc_n = 0;
@@ -111,19 +120,20 @@ __kernel void nn_latest_stamp(__global const PIXEL_T* frames, __global const int
 }
 
 // Nearest voxel, LATEST, pass 2: the hit whose key won writes its value.
-__kernel void nn_latest_write(__global const PIXEL_T* frames, __global const int* pixel_index, const int n_pix,
+__kernel void nn_latest_write(__global const PIXEL_T* frames, __global const int* segs, const int n_pix,
                               const int width, const int frame_stride, __global const long* mats,
                               const int nx, const int ny, const int nz,
                               __global const uint* stamp, __global uint* value, const uint reject_below,
                               const uint base) {
     int c = get_global_id(0), f = get_global_id(1);
-    int k0 = c * CHUNK, k1 = min(k0 + CHUNK, n_pix);
+    SEGMENT_SETUP
+    NN_START
     __global const PIXEL_T* fr = frames + (long)f * frame_stride;
     for (int k = k0; k < k1; ++k) {
-        int p = pixel_index[k];
+        int p = row + k - k0;
         uint val = (uint)fr[p];
-        if (val < reject_below) continue;
-        long vox = nn_voxel(mats, f, p % width, p / width, nx, ny, nz);
+        if (val < reject_below) { px += sx; py += sy; pz += sz; continue; }
+        NN_VOXEL(vox)
         if (vox >= 0 && stamp[vox] == base + (uint)(f * n_pix + k)) value[vox] = val;
     }
 }
@@ -155,21 +165,21 @@ inline int lin_cell(__global const long* mats, int f, int u, int v, int nx, int 
 }
 
 // Trilinear splat. mode 0 = MEAN (weighted sums), 1 = MAXIMUM, 2 = LATEST stamps (corners with w >= 1/8).
-__kernel void lin_splat(__global const PIXEL_T* frames, __global const int* pixel_index, const int n_pix,
+__kernel void lin_splat(__global const PIXEL_T* frames, __global const int* segs, const int n_pix,
                         const int width, const int frame_stride, __global const long* mats,
                         const int nx, const int ny, const int nz,
                         __global float* wsum, __global float* vsum, __global uint* value, __global uint* count,
                         const uint reject_below, const int mode, const uint base_key) {
     int c = get_global_id(0), f = get_global_id(1);
-    int k0 = c * CHUNK, k1 = min(k0 + CHUNK, n_pix);
+    SEGMENT_SETUP
     __global const PIXEL_T* frm = frames + (long)f * frame_stride;
     for (int k = k0; k < k1; ++k) {
-        int p = pixel_index[k];
+        int p = row + k - k0;
         uint val = (uint)frm[p];
         if (val < reject_below) continue;
         long b[3];
         double fr[3];
-        if (!lin_cell(mats, f, p % width, p / width, nx, ny, nz, b, fr)) continue;
+        if (!lin_cell(mats, f, u0 + k - k0, v, nx, ny, nz, b, fr)) continue;
         for (int j = 7; j >= 0; --j) {
             int dx = (j >> 2) & 1, dy = (j >> 1) & 1, dz = j & 1;
             double wx = dx ? fr[0] : 1.0 - fr[0];
@@ -192,21 +202,21 @@ __kernel void lin_splat(__global const PIXEL_T* frames, __global const int* pixe
 }
 
 // LATEST trilinear, pass 2: write the value of the winning (pixel, corner) key.
-__kernel void lin_latest_write(__global const PIXEL_T* frames, __global const int* pixel_index, const int n_pix,
+__kernel void lin_latest_write(__global const PIXEL_T* frames, __global const int* segs, const int n_pix,
                                const int width, const int frame_stride, __global const long* mats,
                                const int nx, const int ny, const int nz,
                                __global const uint* stamp, __global uint* value,
                                const uint reject_below, const uint base_key) {
     int c = get_global_id(0), f = get_global_id(1);
-    int k0 = c * CHUNK, k1 = min(k0 + CHUNK, n_pix);
+    SEGMENT_SETUP
     __global const PIXEL_T* frm = frames + (long)f * frame_stride;
     for (int k = k0; k < k1; ++k) {
-        int p = pixel_index[k];
+        int p = row + k - k0;
         uint val = (uint)frm[p];
         if (val < reject_below) continue;
         long b[3];
         double fr[3];
-        if (!lin_cell(mats, f, p % width, p / width, nx, ny, nz, b, fr)) continue;
+        if (!lin_cell(mats, f, u0 + k - k0, v, nx, ny, nz, b, fr)) continue;
         for (int j = 7; j >= 0; --j) {
             int dx = (j >> 2) & 1, dy = (j >> 1) & 1, dz = j & 1;
             double w = (dx ? fr[0] : 1.0 - fr[0]) * ((dy ? fr[1] : 1.0 - fr[1]) * (dz ? fr[2] : 1.0 - fr[2]));
