@@ -268,9 +268,9 @@ def _parse_phantom(pd: ET.Element, name: str) -> PhantomDefinition:
 
 
 def format_plus_matrix(m: np.ndarray) -> str:
-    """``(4, 4)`` -> PLUS's Matrix attribute text: 16 numbers, one row per line."""
+    """``(4, 4)`` -> PLUS's Matrix attribute text: 16 row-major numbers, rows two spaces apart."""
     m = np.asarray(m, float).reshape(4, 4)
-    return "\n".join(" ".join(f"{v:.9g}" for v in row) for row in m)
+    return "  ".join(" ".join(f"{v:.9g}" for v in row) for row in m)
 
 
 def transform_element(
