@@ -1,10 +1,11 @@
 """A vectorised numpy z-buffer rasterizer for pinhole cameras.
 
-Triangles are rasterised by their pixel bounding boxes, in batches: every (triangle, pixel) candidate of a
-batch is tested at once with affine edge functions, depth is the exact perspective depth (``1/z`` is affine
-in screen space for a planar triangle), and the nearest candidate per pixel wins (``np.minimum.at``, ties
-broken towards the higher face index, so results are deterministic). There is no Python loop over pixels or
-triangles; the only loop is over batches of at most ``max_candidates`` candidates.
+Triangles are rasterised as row spans, all at once: for every (triangle, row) of the triangle's pixel bounding
+box the three barycentric (edge-function) constraints, each linear in u on that row, give the span of
+covered pixel centres; the spans' pixels are then expanded in batches. Depth is the exact perspective depth
+(``1/z`` is affine in screen space for a planar triangle), and the nearest candidate per pixel wins
+(``np.minimum.at``, ties broken towards the higher face index, so results are deterministic). There is no
+Python loop over pixels or triangles; the only loop is over batches of at most ``max_candidates`` pixels.
 
 Conventions: pixel centres at integer coordinates (u = column, v = row); a pixel is covered when its centre
 lies inside the projected triangle (both windings are drawn: no back-face culling, so open meshes render).
@@ -133,31 +134,45 @@ def rasterize_triangles(
     AZ = A1 * d1 + A2 * d2
     BZ = B1 * d1 + B2 * d2
     CZ = iz[:, 0] + C1 * d1 + C2 * d2
-    u0, v0 = umin[sel].astype(np.int64), vmin[sel].astype(np.int64)
-    bws, counts = bw[sel], bw[sel] * bh[sel]
+    v0 = vmin[sel].astype(np.int64)
+    bhs = bh[sel]
+    ulo, uhi = umin[sel], umax[sel]
     face_of = idx[sel]
     eps = -1e-9
-    cum = np.cumsum(counts)
+    # Stage 1: one entry per (triangle, row) with the row's span of u where all three barycentric
+    # constraints hold: l1 >= 0, l2 >= 0 and l0 = 1 - l1 - l2 >= 0, each linear in u on a fixed row.
+    tr = np.repeat(np.arange(len(sel)), bhs)
+    row = v0[tr] + (np.arange(tr.size) - np.repeat(np.cumsum(bhs) - bhs, bhs))
+    fr = row.astype(np.float64)
+    lo = ulo[tr].astype(np.float64)
+    hi = uhi[tr].astype(np.float64)
+    A0, B0, C0 = -(A1 + A2), -(B1 + B2), 1.0 - (C1 + C2)
+    for A, B, C in ((A1, B1, C1), (A2, B2, C2), (A0, B0, C0)):
+        a = A[tr]
+        rhs = eps - (B[tr] * fr + C[tr])  # a * u >= rhs
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bound = rhs / a
+        pos, neg = a > 1e-15, a < -1e-15
+        lo = np.where(pos, np.maximum(lo, np.ceil(bound - 1e-9)), lo)
+        hi = np.where(neg, np.minimum(hi, np.floor(bound + 1e-9)), hi)
+        flat_out = ~pos & ~neg & (rhs > 0)
+        hi = np.where(flat_out, lo - 1, hi)
+    span = np.maximum(hi - lo + 1, 0).astype(np.int64)
+    keep_rows = span > 0
+    tr, row, lo, span = tr[keep_rows], row[keep_rows], lo[keep_rows].astype(np.int64), span[keep_rows]
+    # Stage 2: the pixels of the spans, in batches of at most max_candidates.
+    cum = np.cumsum(span)
     start = 0
-    while start < len(sel):
-        # The largest run of triangles whose candidates fit the budget (at least one triangle).
+    while start < len(span):
         base = cum[start - 1] if start else 0
-        stop = int(np.searchsorted(cum, base + max_candidates, side="right"))
-        stop = max(stop, start + 1)
-        r = np.arange(start, stop)
-        cnt = counts[r]
-        rep = np.repeat(r, cnt)
-        first = np.repeat(np.cumsum(cnt) - cnt, cnt)
-        k = np.arange(rep.size, dtype=np.int64) - first
-        wv = bws[rep]
-        pu = u0[rep] + k % wv
-        pv = v0[rep] + k // wv
-        fu, fv = pu.astype(np.float64), pv.astype(np.float64)
-        l1 = A1[rep] * fu + B1[rep] * fv + C1[rep]
-        l2 = A2[rep] * fu + B2[rep] * fv + C2[rep]
-        inside = (l1 >= eps) & (l2 >= eps) & (l1 + l2 <= 1.0 - eps)
-        rep, pu, pv, fu, fv = rep[inside], pu[inside], pv[inside], fu[inside], fv[inside]
-        izp = AZ[rep] * fu + BZ[rep] * fv + CZ[rep]
+        stop = max(int(np.searchsorted(cum, base + max_candidates, side="right")), start + 1)
+        cnt = span[start:stop]
+        rr = np.repeat(np.arange(start, stop), cnt)
+        k = np.arange(rr.size, dtype=np.int64) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        rep = tr[rr]
+        pu = lo[rr] + k
+        pv = row[rr]
+        izp = AZ[rep] * pu + BZ[rep] * pv + CZ[rep]
         good = izp > 0
         rep, izp = rep[good], izp[good]
         pix = pv[good] * W + pu[good]

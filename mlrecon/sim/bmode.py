@@ -25,7 +25,7 @@ from mlrecon.sim.phantom import BACKGROUND, LESION, REFLECTOR, TISSUE, VESSEL, W
 # almost none, a reflector (tank bottom, wire) shadows what is below.
 ATTENUATION = {BACKGROUND: 0.0, TISSUE: 0.5, LESION: 0.7, VESSEL: 0.15, WATER: 0.002, REFLECTOR: 2.0}
 # Echogenicity (relative scatterer amplitude) of labels without per-instance values.
-ECHO = {BACKGROUND: 0.0, TISSUE: 1.0, LESION: 0.4, VESSEL: 0.02, WATER: 0.01, REFLECTOR: 12.0}
+ECHO = {BACKGROUND: 0.0, TISSUE: 1.0, LESION: 0.4, VESSEL: 0.02, WATER: 0.003, REFLECTOR: 12.0}
 
 
 @dataclasses.dataclass(frozen=True)

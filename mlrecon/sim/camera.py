@@ -21,7 +21,8 @@ sigma_z = 1.28 mm, in line with the Astra's specified +-1-3 mm at 1 m. The depth
 * outside the working range [0.3 m, 8 m].
 
 Colour: the render's flat shading times a per-frame exposure gain (1 +- 3 %, slow drift), plus per-pixel
-Gaussian read noise (2 DN) and shot noise (0.6 sqrt(DN)), rounded to uint8. Depth and colour are registered
+Gaussian read noise (1 DN) and shot noise (0.25 sqrt(DN), about 3 DN at mid-grey: what is left after
+the camera's own denoising), rounded to uint8. Depth and colour are registered
 (one K), as the Astra's depth-to-colour registration delivers.
 """
 
@@ -161,8 +162,8 @@ class DepthNoiseModel:
 class ColorNoiseModel:
     """Exposure and sensor noise of the colour camera (DN = 8-bit digital numbers)."""
 
-    read_dn: float = 2.0
-    shot: float = 0.6
+    read_dn: float = 1.0
+    shot: float = 0.25
     gain_rms: float = 0.03
 
     def apply(self, color: np.ndarray, gain: float, rng: np.random.Generator) -> np.ndarray:

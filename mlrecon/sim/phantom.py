@@ -134,7 +134,16 @@ class Phantom:
         inside = (np.abs(x) <= hx) & (np.abs(y) <= hy) & (z >= 0) & (z <= self.surface.height_at(x, y))
         labels = np.where(inside, TISSUE, BACKGROUND).astype(np.uint8)
         inst = np.where(inside, 0, -1).astype(np.int16)
+        flat = p.reshape(-1, 3)
+        if len(flat) == 0:
+            return labels, inst
+        lo_p, hi_p = flat.min(0), flat.max(0)
+        lo_box = np.array([-hx, -hy, 0.0])
+        hi_box = np.array([hx, hy, float(self.size[2])])
         for i, inc in enumerate(self.inclusions):
+            lo, hi = inc.bounds(lo_box, hi_box)
+            if np.any(hi < lo_p) or np.any(lo > hi_p):
+                continue  # the points' box misses this inclusion
             m = inside & inc.contains(p)
             labels[m] = inc.label
             inst[m] = i + 1

@@ -37,7 +37,7 @@ from mlrecon.sim.bmode import UltrasoundConfig, label_echo, synthesize
 from mlrecon.sim.camera import ColorNoiseModel, DepthNoiseModel, astra2_intrinsics, exposure_gains
 from mlrecon.sim.hand import grip_flexion
 from mlrecon.sim.nwire import NWirePhantom, load_phantom_definition, wire_distance, wire_intersections
-from mlrecon.sim.phantom import PHANTOMS, REFLECTOR, WATER, Phantom, make_phantom
+from mlrecon.sim.phantom import BACKGROUND, PHANTOMS, REFLECTOR, WATER, Phantom, make_phantom
 from mlrecon.sim.scene import FreehandScene
 from mlrecon.sim.trajectory import FAULTS, MODES, FaultEvent, Trajectory, make_fault_schedule
 
@@ -409,7 +409,7 @@ class Simulation:
             span_y = hi[1] - lo[1]
             x = cx + wander(0, 0.005)
             y = cy + wander(1, 0.35 * span_y)
-            z = hi[2] + 0.012 + 0.004 + wander(2, 0.004)
+            z = hi[2] + 0.009 + wander(2, 0.003)
             rot = np.stack(
                 [wander(3, np.deg2rad(10)), wander(4, np.deg2rad(8)), wander(5, np.deg2rad(12))], 1
             )
@@ -446,7 +446,8 @@ class Simulation:
                 d = wire_distance(p, wires)
                 lab = np.where(d[..., 0] <= 0.0004, REFLECTOR, WATER).astype(np.uint8)
             else:
-                lab = np.where(p[..., 2] <= 0.0, REFLECTOR, WATER).astype(np.uint8)
+                z = p[..., 2]  # a 1 mm thick bright bottom plate, nothing coupled below it
+                lab = np.where(z > 0.0, WATER, np.where(z > -0.001, REFLECTOR, BACKGROUND)).astype(np.uint8)
             return lab, np.full(lab.shape, -1, np.int16)
 
         def tracker_frame(k: int) -> list[tuple[str, int, Any]]:

@@ -121,18 +121,68 @@ class FreehandScene:
         pos = c * (1.0 - 0.14 / d) + (1.0 - slide) * 0.45 * x
         return make_T(np.stack([x, y, z], axis=1), pos)
 
+    def _crop(self, items: list[tuple[Mesh, np.ndarray, None]]) -> tuple[int, int, int, int] | None:
+        """Pixel box (u0, v0, u1, v1), exclusive ends, holding every item's projection; None if off-screen."""
+        pts = []
+        for mesh, T, _ in items:
+            v = mesh.vertices @ T[:3, :3].T + T[:3, 3]
+            v = v[v[:, 2] > 1e-3]
+            if len(v):
+                pts.append(v)
+        if not pts:
+            return None
+        p = np.concatenate(pts) @ self.K.T
+        uv = p[:, :2] / p[:, 2:3]
+        u0 = int(np.clip(np.floor(uv[:, 0].min()) - 1, 0, self.width))
+        v0 = int(np.clip(np.floor(uv[:, 1].min()) - 1, 0, self.height))
+        u1 = int(np.clip(np.ceil(uv[:, 0].max()) + 2, 0, self.width))
+        v1 = int(np.clip(np.ceil(uv[:, 1].max()) + 2, 0, self.height))
+        if u1 <= u0 or v1 <= v0:
+            return None
+        return u0, v0, u1, v1
+
     def render(self, T_C_P: np.ndarray, flex: np.ndarray, occluder_slide: float = 0.0) -> FrameRender:
-        """Render the frame with the probe at T_C_P, the grip ``flex`` (5, 3) and the occluder's slide."""
+        """Render the frame with the probe at T_C_P, the grip ``flex`` (5, 3) and the occluder's slide.
+
+        Only the moving objects are rasterised, inside the pixel box of their projection, and z-merged over
+        the static render.
+        """
         hand = self.hand.mesh(flex)
         items: list[tuple[Mesh, np.ndarray, None]] = [(self.probe_mesh, T_C_P, None), (hand, T_C_P, None)]
         if occluder_slide > 0:
             items.append((self.occluder, self.occluder_pose(T_C_P, occluder_slide), None))
-        over = render_scene(items, self.K, self.width, self.height)
-        alone = render_scene([(self.probe_mesh, T_C_P, None)], self.K, self.width, self.height)
-        res = composite(self.background, over, object_offset=PROBE)
+        bg = self.background
+        res = RenderResult(
+            bg.color.copy(),
+            bg.depth.copy(),
+            bg.mask.copy(),
+            bg.face_id.copy(),
+            bg.object_id.copy(),
+            bg.normals.copy(),
+        )
+        box = self._crop(items)
+        full = 0
+        if box is not None:
+            u0, v0, u1, v1 = box
+            Kc = self.K.copy()
+            Kc[0, 2] -= u0
+            Kc[1, 2] -= v0
+            w, h = u1 - u0, v1 - v0
+            over = render_scene(items, Kc, w, h)
+            alone = render_scene([(self.probe_mesh, T_C_P, None)], Kc, w, h)
+            full = int(alone.mask.sum())
+            sl = (slice(v0, v1), slice(u0, u1))
+            base = RenderResult(
+                bg.color[sl], bg.depth[sl], bg.mask[sl], bg.face_id[sl], bg.object_id[sl], bg.normals[sl]
+            )
+            merged = composite(base, over, object_offset=PROBE)
+            res.color[sl] = merged.color
+            res.depth[sl] = merged.depth
+            res.mask[sl] = merged.mask
+            res.face_id[sl] = merged.face_id
+            res.object_id[sl] = merged.object_id
+            res.normals[sl] = merged.normals
         mask = res.object_id == PROBE
-        full = int(alone.mask.sum())
-        # The static scene can hide the probe too (the phantom's far side): count it against the unoccluded
-        # probe over the background.
+        # The static scene can hide the probe too: visibility counts against the probe alone.
         vis = float(mask.sum()) / full if full else 0.0
         return FrameRender(res, mask, vis, full)

@@ -3,7 +3,7 @@
   fCal 2.0 N-wire calibration phantom (PerkLab, Queen's University), wiring version 2.0, as a PLUS
   PhantomDefinition. Three N patterns of three wires; end points in millimetres in the phantom frame.
   Numbers from the published fCal 2.0 phantom definition used by PLUS fCal (3 N-wires configuration).
-  Used by `mlrecon simulate --scene nwire` when no `phantom_config` XML is given.
+  Used by the N-wire scene of mlrecon simulate when no phantom_config XML is given.
 -->
 <PhantomDefinition>
   <Description Name="fCAL" Type="Multi-N" Version="2.0" WiringVersion="2.0" Institution="Queen's University PerkLab" />
