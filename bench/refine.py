@@ -2,14 +2,15 @@
 
 Protocol (paper Table 2, on simulated data): 5 free-scanning trials of 60 s at 30 Hz whose seeds are not used
 in training (training draws all its scans from one generator seeded with the training seed, 0 by default;
-these trials use seeds 1000..1004), clean trajectories from :mod:`mlrecon.refine.trajectories`, noisy input
-from the tracker error model of :mod:`mlrecon.refine.noise` (not real tracker output). Every method gets the
+these trials use seeds 1000..1004), clean trajectories from the simulator's trajectory model
+(:func:`mlrecon.refine.trajectories.make_sim_trajectory`, mode ``free``), noisy input from the tracker error
+model of :mod:`mlrecon.refine.noise` (not real tracker output). Every method gets the
 same noisy sequence with its missing frames; metrics from :func:`mlrecon.eval.poses.pose_metrics` (missing
 frames are not scored), reported as [mean, std] over the trials. Timing: offline refiner inference on a
 10,000-frame sequence against the median filter on the same sequence, best of 3 each.
 
 Options (``-o KEY=VALUE``): ``trials`` (5), ``seconds`` (60), ``model`` (ONNX path), ``timing_frames``
-(10000), ``seed0`` (1000).
+(10000), ``seed0`` (1000), ``source`` (``sim`` or ``own``: the refiner's own trajectory model).
 """
 
 from __future__ import annotations
@@ -75,12 +76,13 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     n_time = int(options.get("timing_frames", 2000 if quick else 10000))
     seed0 = int(options.get("seed0", 1000))
     model = Path(str(options.get("model", DEFAULT_MODEL)))
+    source = str(options.get("source", "sim"))
     refiner = OnnxRefiner(model)
     methods = _methods(refiner)
     per: dict[str, list[dict[str, Any]]] = {k: [] for k in methods}
     scans: list[Scan] = []
     for k in range(trials):
-        scan = make_scan(np.random.default_rng(seed0 + k), mode="free", seconds=seconds)
+        scan = make_scan(np.random.default_rng(seed0 + k), mode="free", seconds=seconds, source=source)
         scans.append(scan)
         truth = _series(scan.t, scan.clean, np.ones(len(scan.t), bool))
         for name, fn in methods.items():
@@ -95,7 +97,7 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     }
     # Timing on one long sequence (concatenated free scans).
     rng = np.random.default_rng(seed0 + 100)
-    long = make_scan(rng, mode="free", seconds=n_time / 30.0 + 1)
+    long = make_scan(rng, mode="free", seconds=n_time / 30.0 + 1, source=source)
     t, T, v = long.t[:n_time], long.noisy[:n_time], long.valid[:n_time]
     refine_sequence(refiner, t, T, v)  # warm-up
     t_ref = _best_of(lambda: refine_sequence(refiner, t, T, v))
@@ -116,6 +118,7 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
             "seconds": seconds,
             "rate_hz": 30.0,
             "mode": "free",
+            "trajectories": source,
             "seeds": [seed0 + k for k in range(trials)],
             "input": "tracker error model (mlrecon.refine.noise), not real tracker output",
             "windows": {"mean": 15, "median": 15},

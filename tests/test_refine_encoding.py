@@ -113,3 +113,22 @@ def test_window_sampler_shapes_and_reference() -> None:
     assert x.shape == y.shape == (4, 9, 64) and x.dtype == np.float32
     np.testing.assert_array_equal(x[:, 6:, 0], 0.0)  # normalised with the input's first position
     assert np.abs(y[:, 6:, 0]).max() < 0.5  # the clean target is close to it
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_simulator_trajectories_in_the_camera_frame(mode: str) -> None:
+    from mlrecon.refine.trajectories import make_sim_trajectory
+
+    t, T = make_sim_trajectory(mode, 20.0, 30.0, np.random.default_rng(8))
+    assert T.shape == (len(t), 4, 4) and len(t) == 600
+    z = T[:, :3, 3][:, 2]
+    assert 0.3 < z.min() and z.max() < 1.0  # in front of the camera, at the scene's distance
+    assert np.all(T[:, 2, 2] > 0.2)  # probe z (into the tissue) points away from the camera
+
+
+def test_make_scan_sources() -> None:
+    rng = np.random.default_rng(9)
+    assert make_scan(rng, seconds=5.0, source="sim").source == "sim"
+    assert make_scan(rng, seconds=5.0, source="own").source == "own"
+    with pytest.raises(ValueError, match="source"):
+        make_scan(rng, seconds=5.0, source="other")

@@ -9,10 +9,13 @@ import numpy as np
 from mlrecon.refine.encoding import encode_poses, normalise, reference
 from mlrecon.refine.gaps import fill_missing
 from mlrecon.refine.noise import TrackerErrorModel, corrupt
-from mlrecon.refine.trajectories import MODES, make_clean_trajectory
+from mlrecon.refine.trajectories import MODES, make_clean_trajectory, make_sim_trajectory
 
 MODE_WEIGHTS: tuple[float, ...] = (0.2, 0.2, 0.2, 0.4)
 """Sampling weights of :data:`mlrecon.refine.trajectories.MODES` (free combinations the most)."""
+SIM_FRACTION: float = 0.5
+"""Share of training scans drawn from the simulator's trajectory model; the rest from the refiner's own."""
+SOURCES: tuple[str, ...] = ("sim", "own")
 
 
 @dataclasses.dataclass
@@ -33,6 +36,7 @@ class Scan:
     """
 
     mode: str
+    source: str
     t: np.ndarray
     clean: np.ndarray
     noisy: np.ndarray
@@ -45,15 +49,37 @@ def make_scan(
     seconds: float | None = None,
     rate_hz: float = 30.0,
     model: TrackerErrorModel | None = None,
+    source: str | None = None,
 ) -> Scan:
-    """One scan: a clean trajectory (random mode and 20-80 s unless given) and its noisy version."""
+    """One scan: a clean trajectory and its noisy version.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    mode : str, optional
+        Trajectory mode; random by :data:`MODE_WEIGHTS` if None.
+    seconds : float, optional
+        Duration; uniform in 20-80 s if None.
+    rate_hz : float
+        Pose rate, Hz.
+    model : TrackerErrorModel, optional
+    source : {"sim", "own"}, optional
+        Trajectory model: the simulator's (:func:`mlrecon.refine.trajectories.make_sim_trajectory`) or the
+        refiner's own (:func:`mlrecon.refine.trajectories.make_clean_trajectory`); random by
+        :data:`SIM_FRACTION` if None.
+    """
+    if source is None:
+        source = "sim" if rng.random() < SIM_FRACTION else "own"
+    if source not in SOURCES:
+        raise ValueError(f"unknown trajectory source {source!r}; expected one of {', '.join(SOURCES)}")
     if mode is None:
         mode = str(rng.choice(MODES, p=MODE_WEIGHTS))
     if seconds is None:
         seconds = float(rng.uniform(20.0, 80.0))
-    t, clean = make_clean_trajectory(mode, seconds, rate_hz, rng)
+    make = make_sim_trajectory if source == "sim" else make_clean_trajectory
+    t, clean = make(mode, seconds, rate_hz, rng)
     noisy, valid = corrupt(t, clean, rng, model)
-    return Scan(mode, t, clean, noisy, valid)
+    return Scan(mode, source, t, clean, noisy, valid)
 
 
 class WindowSampler:

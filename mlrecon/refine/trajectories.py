@@ -116,3 +116,40 @@ def make_clean_trajectory(
     w = np.stack([_smooth_noise(t, rng, a, 0.4) for a in (0.12, 0.12, 0.15)], axis=-1) + base_tilt
     R = R_C_S @ so3_exp(w)
     return t, make_T(R, pos)
+
+
+def camera_from_phantom(rng: np.random.Generator, top_m: float = 0.06) -> np.ndarray:
+    """A random camera placement T_C_Ph drawn like the simulator's freehand scene.
+
+    As :class:`mlrecon.sim.scene.FreehandScene`: the phantom rotated up to 20 degrees on the table, the
+    camera 0.55-0.75 m from a point 0.6 of the way up the phantom, 20-40 degrees from vertical, any azimuth.
+    """
+    from mlrecon.geometry.transforms import invert, look_at
+
+    yaw = rng.uniform(-0.35, 0.35)
+    T_W_Ph = make_T(so3_exp(np.array([0.0, 0.0, yaw])), np.array([*rng.uniform(-0.03, 0.03, 2), 0.0]))
+    target = T_W_Ph[:3, 3] + np.array([0.0, 0.0, 0.6 * top_m])
+    dist = rng.uniform(0.55, 0.75)
+    tilt = np.deg2rad(rng.uniform(20, 40))
+    az = rng.uniform(0, 2 * np.pi)
+    eye = target + dist * np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
+    T_W_C = look_at(eye, target, -np.array([np.cos(az), np.sin(az), 0.0]))
+    return invert(T_W_C) @ T_W_Ph
+
+
+def make_sim_trajectory(
+    mode: str, seconds: float, rate_hz: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """A clean scan from the simulator's trajectory model (:func:`mlrecon.sim.trajectory.make_trajectory`)
+    on a flat (phantoms A, B) or dome (phantom C) surface, seen from a random camera placement.
+
+    Returns t (N,) s and T_C_P (N, 4, 4), metres, like :func:`make_clean_trajectory`.
+    """
+    from mlrecon.sim.surface import DomeSurface, FlatSurface
+    from mlrecon.sim.trajectory import make_trajectory
+
+    surface = DomeSurface() if rng.random() < 1.0 / 3.0 else FlatSurface()
+    top = surface.base + surface.dome if isinstance(surface, DomeSurface) else surface.height
+    T_C_Ph = camera_from_phantom(rng, top)
+    t, T_Ph_P = make_trajectory(mode, seconds, rate_hz, rng, surface)
+    return t, T_C_Ph @ T_Ph_P
