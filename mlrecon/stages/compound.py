@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -111,8 +111,7 @@ class CompoundVolume(Stage):
         return int(round((self.calibration.lag_s if self.calibration else 0.0) * 1e9))
 
     def _resolve(self, final: bool) -> None:
-        """Pose the pending frames whose acquisition time is bracketed by pose samples (or all, at the
-        end)."""
+        """Pose pending frames whose acquisition time is bracketed by pose samples (all at the end)."""
         if not self.pending or self.calibration is None:
             return
         last_pose = self.pose_t[-1] if self.pose_t else -(2**62)
@@ -218,7 +217,7 @@ class VolumeSink(Stage):
     """
 
     inputs = {"volume": InputPort(Volume, "volumes; the last one is written", policy="latest")}
-    outputs: dict[str, OutputPort] = {}
+    outputs: ClassVar[dict[str, OutputPort]] = {}
     params = {"path": Param(str, "", "output file (.nrrd or .mha); empty: beside the output recording")}
 
     def setup(self) -> None:
