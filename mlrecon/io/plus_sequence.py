@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import bz2
 import gzip
+import math
 import re
 import zlib
 from collections.abc import Iterable
@@ -123,6 +124,7 @@ NRRD_FIELDS = {
     "datafile",
     "number",
 }
+MAX_FRAMES = 10_000_000
 _FRAME_RE = re.compile(r"^Seq_Frame(\d+)_(.+)$")
 # Header keys the writer derives from the image array; they are not copied from ``header``.
 _MHA_DERIVED = {
@@ -400,9 +402,13 @@ def _parse_mha(data: bytes, name: str, base_dir: Path | None, path: Path | None)
     if ndims == 2:
         dims = [*dims, 1]
     nframes = dims[-1]
+    if nframes > MAX_FRAMES:
+        raise UserError(
+            f"{name}: {nframes} frames (last size of the image dimensions), at most {MAX_FRAMES} supported"
+        )
     frame_shape = tuple(reversed(dims[:-1]))
     shape = (nframes, *frame_shape) + ((ncomp,) if ncomp > 1 else ())
-    count = int(np.prod(shape, dtype=np.int64))
+    count = math.prod(shape)
     nbytes = count * dtype.itemsize
     if nbytes > 1 << 34:
         raise UserError(f"{name}: DimSize {header['DimSize']!r} asks for {nbytes} bytes, more than 16 GiB")
@@ -484,9 +490,13 @@ def _parse_nrrd(data: bytes, name: str, base_dir: Path | None, path: Path | None
     endian = header.get("endian", "little")
     dtype = np.dtype(NRRD_TYPES[tname]).newbyteorder(">" if endian == "big" else "<")
     nframes = dims[-1]
+    if nframes > MAX_FRAMES:
+        raise UserError(
+            f"{name}: {nframes} frames (last size of the image dimensions), at most {MAX_FRAMES} supported"
+        )
     frame_shape = tuple(reversed(dims[:-1]))
     shape = (nframes, *frame_shape) + ((ncomp,) if ncomp > 1 else ())
-    count = int(np.prod(shape, dtype=np.int64))
+    count = math.prod(shape)
     nbytes = count * dtype.itemsize
     if nbytes > 1 << 34:
         raise UserError(f"{name}: NRRD sizes {header['sizes']!r} ask for {nbytes} bytes, more than 16 GiB")
