@@ -10,8 +10,17 @@ import numpy as np
 
 from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import render
-from mlrecon.runtime.messages import CameraInfo, Image
-from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, StageConfigError, register_stage
+from mlrecon.runtime.messages import CameraInfo, Image, Pose
+from mlrecon.runtime.stage import (
+    REQUIRED,
+    InputPort,
+    Out,
+    OutputPort,
+    Param,
+    Stage,
+    StageConfigError,
+    register_stage,
+)
 from mlrecon.track.appearance import ReferenceAppearance, SegmentParams
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
 from mlrecon.track.view_model import view_pose
@@ -155,4 +164,90 @@ class ReferenceSegmenter(Stage):
             self.pending[t] = payload
             for k in [k for k in self.pending if k < t - 2_000_000_000]:
                 del self.pending[k]
+        return self._try(t)
+
+
+@register_stage("segment.sam2")
+class Sam2Segmenter(Stage):
+    """Segment the probe with SAM 2 (user-supplied encoder / decoder ONNX files in samexporter's layout),
+    prompted with the box of the probe mesh projected at the latest tracked pose; without a tracked pose
+    (the first frame, a lost track) with the box of the reference appearance model's mask."""
+
+    inputs = {
+        "color": InputPort(Image, "RGB frames (rgb8)", cadence_hz=3.0),
+        "depth": InputPort(Image, "depth (32FC1, metres), for the reference model's first prompt"),
+        "calibration": InputPort(CameraInfo, "camera intrinsics"),
+        "pose": InputPort(Pose, "tracked pose T_C_P for the prompt box", optional=True),
+    }
+    outputs = {"mask": OutputPort(Image, "probe mask (mono8, 0/255)")}
+    params = {
+        "encoder": Param(str, REQUIRED, "SAM 2 image encoder ONNX file", path=True),
+        "decoder": Param(str, REQUIRED, "SAM 2 mask decoder ONNX file", path=True),
+        "box_margin_px": Param(float, 10.0, "margin added around the prompt box, pixels", min=0.0),
+        "min_iou": Param(
+            float, 0.0, "masks whose predicted IoU is lower are emitted empty", min=0.0, max=1.0
+        ),
+    }
+
+    @property
+    def pv(self) -> dict[str, Any]:
+        return param_values(self)
+
+    def setup(self) -> None:
+        from mlrecon.track.sam2 import Sam2
+
+        self.model = Sam2(
+            self.context.resolve_path(self.pv["encoder"]), self.context.resolve_path(self.pv["decoder"])
+        )
+        self.mesh = probe_mesh_from_context(self.context)
+        p = SegmentParams(
+            object_size_m=float(np.linalg.norm(self.mesh.vertices.max(0) - self.mesh.vertices.min(0)))
+        )
+        self.reference = ReferenceAppearance(
+            render_references(self.mesh), p, seed=int(self.context.rng.integers(1 << 31))
+        )
+        self.K: np.ndarray | None = None
+        self.size = (0, 0)
+        self.pose: Pose | None = None
+        self.depths = TimeBuffer(8)
+        self.pending: dict[int, Image] = {}
+
+    def prompt_box(self, color: np.ndarray, depth: np.ndarray) -> np.ndarray | None:
+        """The prompt box (x0, y0, x1, y1) for one frame (see the class docstring)."""
+        from mlrecon.track.sam2 import mask_box, projected_box
+
+        H, W = color.shape[:2]
+        m = float(self.pv["box_margin_px"])
+        if self.pose is not None and self.pose.valid and self.K is not None:
+            b = projected_box(self.mesh.vertices, np.asarray(self.pose.T, float), self.K, W, H, m)
+            if b is not None:
+                return b
+        return mask_box(self.reference.segment(color, depth, self.K), m)
+
+    def _try(self, t: int) -> list[Out]:
+        c, d = self.pending.get(t), self.depths.get(t)
+        if c is None or not isinstance(d, Image):
+            return []
+        del self.pending[t]
+        box = self.prompt_box(c.data, d.data)
+        if box is None:
+            mask = np.zeros(c.data.shape[:2], bool)
+        else:
+            mask, score = self.model.segment(c.data, box)
+            if score < float(self.pv["min_iou"]):
+                mask[:] = False
+        return [Out("mask", t, Image(mask.astype(np.uint8) * 255, "mono8", c.frame_id or "camera"))]
+
+    def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
+        t = log_time_ns
+        if port == "calibration":
+            self.K = np.asarray(payload.K, float)
+            return []
+        if port == "pose":
+            self.pose = payload
+            return []
+        if port == "depth":
+            self.depths.put(t, payload)
+        else:
+            self.pending[t] = payload
         return self._try(t)

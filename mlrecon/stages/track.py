@@ -20,7 +20,16 @@ from typing import Any
 import numpy as np
 
 from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
-from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, StageConfigError, register_stage
+from mlrecon.runtime.stage import (
+    REQUIRED,
+    InputPort,
+    Out,
+    OutputPort,
+    Param,
+    Stage,
+    StageConfigError,
+    register_stage,
+)
 from mlrecon.track.icg import ICGConfig, ICGTracker
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
 from mlrecon.track.view_model import cached_view_model
@@ -225,3 +234,77 @@ class ICGTrackStage(TrackerStage):
     def stop_tracking(self) -> None:
         if self.tracker is not None:
             self.tracker.lose()
+
+
+@register_stage("track.foundationpose")
+class FoundationPoseTrackStage(TrackerStage):
+    """Track the probe with FoundationPose render-and-compare (user-supplied refiner and scorer ONNX files,
+    NGC ``input1``/``input2`` or ``render_input``/``transf_input`` naming), rendering with the CPU
+    rasterizer. Without a pose it registers itself on the first frame that has a mask (42 views x 6 in-plane
+    rotations, 5 refine passes, scorer); it also accepts poses fed back from ``reinit.global``. Tracking
+    runs 2 refine passes per frame. Same hold / release protocol as ``track.icg``."""
+
+    inputs = {
+        **TrackerStage.inputs,
+        "mask": InputPort(Image, "probe mask, for the registration of the first pose", optional=True),
+    }
+    params = {
+        **TrackerStage.common_params,
+        "refiner": Param(str, REQUIRED, "refiner ONNX (refine_model.onnx or refiner_hwc.onnx)", path=True),
+        "scorer": Param(str, REQUIRED, "scorer ONNX (score_model.onnx or scorer_hwc.onnx)", path=True),
+        "register_passes": Param(int, 5, "refine passes of the registration", min=1),
+        "track_passes": Param(int, 2, "refine passes per tracked frame", min=1),
+        "views_subdiv": Param(
+            int, 1, "icosphere subdivisions of the registration views (1 = 42)", min=0, max=3
+        ),
+        "n_inplane": Param(int, 6, "in-plane rotations per registration view", min=1),
+        "batch": Param(int, 64, "hypotheses per onnxruntime call", min=1),
+        "max_jump_m": Param(float, 0.05, "a tracked step longer than this is reported lost, metres", min=0.0),
+    }
+
+    def setup(self) -> None:
+        super().setup()
+        from mlrecon.track.foundationpose import FoundationPose, FPConfig
+
+        cfg = FPConfig(
+            register_passes=int(self.pv["register_passes"]),
+            track_passes=int(self.pv["track_passes"]),
+            views_subdiv=int(self.pv["views_subdiv"]),
+            n_inplane=int(self.pv["n_inplane"]),
+            batch=int(self.pv["batch"]),
+        )
+        self.fp = FoundationPose(
+            probe_mesh_from_context(self.context),
+            self.context.resolve_path(self.pv["refiner"]),
+            self.context.resolve_path(self.pv["scorer"]),
+            cfg,
+        )
+        self.T: np.ndarray | None = None
+        self.masks = TimeBuffer(8)
+
+    def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
+        if port == "mask":
+            self.masks.put(log_time_ns, payload)
+            return self._frame(log_time_ns)  # a frame waiting for its mask to register
+        return super().process(port, log_time_ns, payload)
+
+    def track_frame(self, t: int, color: np.ndarray, depth: np.ndarray) -> Pose:
+        assert self.K is not None
+        if self.T is None:
+            m = self.masks.get(t)
+            if not isinstance(m, Image):
+                return Pose.missing()
+            self.T = self.fp.register(m.data, color, depth, self.K)
+            return Pose(self.T) if self.T is not None else Pose.missing()
+        T = self.fp.track(self.T, color, depth, self.K)
+        if not np.all(np.isfinite(T)) or np.linalg.norm(T[:3, 3] - self.T[:3, 3]) > self.pv["max_jump_m"]:
+            self.T = None
+            return Pose.missing()
+        self.T = T
+        return Pose(T)
+
+    def reset_to(self, T: np.ndarray, color: np.ndarray | None, depth: np.ndarray | None) -> None:
+        self.T = np.asarray(T, float).copy()
+
+    def stop_tracking(self) -> None:
+        self.T = None
