@@ -289,3 +289,50 @@ def test_cli_inspect_on_bad_input_exits_2_with_one_line(
     assert main(["inspect", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "not an MCAP file" in err and str(bad) in err
+
+
+_LIVE_GRAPH = """
+stages:
+  - name: cam
+    uses: source.synthetic
+    outputs: {color: /camera/color, depth: /camera/depth}
+    params: {rate_hz: 30, duration_s: 0, width: 32, height: 24}
+"""
+
+
+def test_sigkilled_mlrecon_run_output_is_inspected_and_replayed(tmp_path: Path) -> None:
+    """Issue 8: ``mlrecon run --live --output`` killed with SIGKILL loses at most about the last second."""
+    graph = tmp_path / "live.yaml"
+    graph.write_text(_LIVE_GRAPH)
+    out = tmp_path / "live.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mlrecon", "run", str(graph), "--live", "--no-input", "--output", str(out)],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 5_000):
+            time.sleep(0.05)
+        assert out.exists() and out.stat().st_size >= 5_000, "the run never recorded a chunk"
+        t_recording = time.monotonic()  # the first chunk is on disk: messages have been flowing
+        time.sleep(2.5)
+        proc.send_signal(signal.SIGKILL)
+        alive = time.monotonic() - t_recording
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    info = summarize(out)
+    assert info["summary"] is False and info["recovered"] is True
+    color = info["channels"]["/camera/color"]
+    span_s = (color["end_ns"] - color["start_ns"]) / 1e9
+    # live log time is device time: the recovered stream covers all but about the last second
+    assert span_s >= alive - 1.0 - 0.5, (span_s, alive)
+    assert color["count"] >= 0.9 * 30 * span_s
+    with pytest.warns(RecordingWarning, match="no readable summary"):
+        n = sum(1 for topic, _, _ in mcap_io.read(out) if topic == "/camera/color")
+    assert n == color["count"]
