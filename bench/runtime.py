@@ -63,8 +63,8 @@ def _chain(folder: Path, n: int, compression: str) -> dict[str, Any]:
         assert res.stats[-1]["messages_out"] == n, res.stats
         return time.perf_counter() - t0
 
-    base = min(plain() for _ in range(2))
-    mine = min(ours() for _ in range(2))
+    rounds = [(plain(), ours()) for _ in range(3)]
+    base, mine = min(r[0] for r in rounds), min(r[1] for r in rounds)
     overhead_us = (mine - base) / (n * 8) * 1e6
     return {
         "messages": n,
@@ -124,9 +124,9 @@ def _frames(folder: Path, n: int, compression: str) -> dict[str, Any]:
         assert res.stats[0]["messages_out"] == n and res.error is None
         return time.perf_counter() - t0
 
-    t_plain = min(plain_decode_encode() for _ in range(2))
-    t_copy = min(plain_copy() for _ in range(2))
-    t_ours = min(ours() for _ in range(2))
+    # interleaved rounds, best of each: the machine is shared, and the load drifts between runs
+    rounds = [(plain_decode_encode(), plain_copy(), ours()) for _ in range(3)]
+    t_plain, t_copy, t_ours = (min(r[i] for r in rounds) for i in range(3))
     fps = n / t_ours
     return {
         "frame_pairs": n,

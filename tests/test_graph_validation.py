@@ -300,3 +300,16 @@ def test_graph_error_lists_everything(tmp_path: Path) -> None:
 def test_shape_problems_are_problems(tmp_path: Path, text: str) -> None:
     probs = problems(tmp_path, text)
     assert probs and all(p.loc.line >= 1 for p in probs)
+
+
+def test_uses_never_imports_modules(tmp_path: Path) -> None:
+    import sys
+
+    before = set(sys.modules)
+    text = "stages:\n  - {name: a, uses: 'json.tool:main'}\n  - {name: b, uses: antigravity}\n"
+    probs = problems(tmp_path, text)
+    assert [p.message.split(";")[0] for p in probs] == [
+        "unknown stage type 'json.tool:main'",
+        "unknown stage type 'antigravity'",
+    ]
+    assert "json.tool" not in set(sys.modules) - before and "antigravity" not in sys.modules
