@@ -1,0 +1,216 @@
+"""Reconstruction metrics of a compounded volume against truth labels (the paper's protocol).
+
+Protocol (documented in docs/compounding.md):
+
+1. The truth label volume (simulator: phantom frame, labels 0..5) is resampled into the compounded volume's
+   grid by nearest neighbour through ``T_vol_labels`` (for a simulated recording ``T_C_Phantom`` from
+   /truth/phantom_pose), so both live voxel for voxel in one grid. Only voxels the reconstruction covers
+   (non-zero coverage, or non-zero value where no coverage is given) take part.
+2. The compounded volume is smoothed (Gaussian, ``sigma_vox``) and segmented per structure class (lesion,
+   vessel): the polarity (darker or brighter than tissue) comes from the class's mean intensity against the
+   tissue's, and the threshold is Otsu's between the class and tissue voxels near the structure.
+3. Connected components (26-connectivity) of the truth class and of the segmentation are matched: each
+   truth component takes the predicted component overlapping it most.
+4. Per matched structure: Dice, Hausdorff distance (max and 95th percentile of the symmetric surface
+   distances), average symmetric surface distance, and the size error along the truth component's principal
+   axes (extent of each mask projected on the axes, estimate minus truth). Distances in mm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+from mlrecon.errors import UserError
+from mlrecon.runtime.messages import Volume
+
+STRUCTURES = {2: "lesion", 3: "vessel"}
+TISSUE = 1
+_CONN = np.ones((3, 3, 3), bool)
+
+
+def voxel_to_world(vol: Volume) -> np.ndarray:
+    """(4, 4) matrix from voxel index (x, y, z, 1) to the volume's frame, metres."""
+    M = np.eye(4)
+    M[:3, :3] = np.asarray(vol.direction, float) @ np.diag(np.asarray(vol.spacing, float))
+    M[:3, 3] = np.asarray(vol.origin, float)
+    return M
+
+
+def resample_labels(labels: Volume, target: Volume, T_target_labels: np.ndarray) -> np.ndarray:
+    """Nearest-neighbour resampling of ``labels`` into ``target``'s grid.
+
+    Parameters
+    ----------
+    labels : Volume
+        Label volume (uint8) in its own frame.
+    target : Volume
+        Grid to resample into.
+    T_target_labels : ndarray
+        (4, 4) maps points of the labels' frame to the target's frame, metres.
+
+    Returns
+    -------
+    ndarray
+        (Z, Y, X) uint8 labels on the target grid (0 outside the label volume).
+    """
+    nz, ny, nx = target.data.shape
+    M = np.linalg.inv(voxel_to_world(labels)) @ np.linalg.inv(T_target_labels) @ voxel_to_world(target)
+    out = np.zeros((nz, ny, nx), np.uint8)
+    lz, ly, lx = labels.data.shape
+    xs = np.arange(nx, dtype=float)
+    for z in range(nz):
+        yy, xx = np.meshgrid(np.arange(ny, dtype=float), xs, indexing="ij")
+        p = (
+            M[:3, 0, None, None] * xx
+            + M[:3, 1, None, None] * yy
+            + M[:3, 2, None, None] * z
+            + M[:3, 3, None, None]
+        )
+        q = np.floor(p + 0.5).astype(np.int64)
+        ok = (q[0] >= 0) & (q[0] < lx) & (q[1] >= 0) & (q[1] < ly) & (q[2] >= 0) & (q[2] < lz)
+        out[z][ok] = labels.data[q[2][ok], q[1][ok], q[0][ok]]
+    return out
+
+
+def otsu_threshold(values: np.ndarray) -> float:
+    """Otsu's threshold of a 1-D sample (256-bin histogram over its range)."""
+    v = np.asarray(values, float)
+    lo, hi = float(v.min()), float(v.max())
+    if hi <= lo:
+        return lo
+    hist, edges = np.histogram(v, bins=256, range=(lo, hi))
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    w0 = np.cumsum(hist)
+    w1 = w0[-1] - w0
+    m0 = np.cumsum(hist * centres)
+    mu0 = m0 / np.maximum(w0, 1)
+    mu1 = (m0[-1] - m0) / np.maximum(w1, 1)
+    between = w0 * w1 * (mu0 - mu1) ** 2
+    return float(centres[int(np.argmax(between))])
+
+
+def _surface(mask: np.ndarray) -> np.ndarray:
+    return mask & ~ndimage.binary_erosion(mask, structure=_CONN, border_value=0)
+
+
+def surface_distances(a: np.ndarray, b: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """Symmetric surface distances between masks ``a`` and ``b`` (concatenated a->b and b->a), same units
+    as ``spacing`` ((3,) along x, y, z)."""
+    samp = tuple(float(s) for s in np.asarray(spacing)[::-1])  # (z, y, x)
+    sa, sb = _surface(a), _surface(b)
+    if not sa.any() or not sb.any():
+        return np.array([np.inf])
+    da = ndimage.distance_transform_edt(~sb, sampling=samp)[sa]
+    db = ndimage.distance_transform_edt(~sa, sampling=samp)[sb]
+    return np.concatenate([da, db])
+
+
+def principal_extents(mask: np.ndarray, axes: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """Extent of ``mask`` along each of the (3, 3) unit ``axes`` (rows, in x/y/z voxel-space metres)."""
+    z, y, x = np.nonzero(mask)
+    if x.size == 0:
+        return np.zeros(3)
+    pts = np.stack([x, y, z], axis=1) * np.asarray(spacing)[None, :]
+    proj = pts @ axes.T
+    return proj.max(axis=0) - proj.min(axis=0) + np.abs(axes) @ np.asarray(spacing)
+
+
+@dataclasses.dataclass
+class StructureMetrics:
+    name: str
+    component: int
+    dice: float
+    hausdorff_mm: float
+    hausdorff95_mm: float
+    asd_mm: float
+    size_true_mm: list[float]
+    size_error_mm: list[float]
+    voxels_true: int
+    voxels_est: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def segment(
+    values: np.ndarray,
+    truth: np.ndarray,
+    cls: int,
+    covered: np.ndarray,
+    sigma_vox: float,
+    margin_vox: int = 6,
+) -> np.ndarray:
+    """Segment class ``cls`` in ``values`` (see module docstring, step 2). Returns a (Z, Y, X) bool mask."""
+    sm = ndimage.gaussian_filter(values.astype(np.float64), sigma_vox)
+    inside = (truth == cls) & covered
+    tissue = (truth == TISSUE) & covered
+    if not inside.any() or not tissue.any():
+        return np.zeros_like(covered)
+    near = ndimage.binary_dilation(truth == cls, structure=_CONN, iterations=margin_vox) & covered
+    sample = sm[near & (inside | tissue)]
+    thr = otsu_threshold(sample)
+    darker = sm[inside].mean() < sm[tissue].mean()
+    seg = (sm < thr) if darker else (sm > thr)
+    return seg & covered & (truth != 0)
+
+
+def evaluate(
+    volume: Volume,
+    truth_labels: np.ndarray,
+    *,
+    coverage: np.ndarray | None = None,
+    sigma_vox: float = 1.0,
+    min_voxels: int = 20,
+) -> list[StructureMetrics]:
+    """Per-structure metrics of ``volume`` against labels already on its grid (:func:`resample_labels`)."""
+    values = np.asarray(volume.data)
+    if truth_labels.shape != values.shape:
+        raise UserError(
+            f"truth labels of shape {truth_labels.shape} do not match the volume's {values.shape}"
+        )
+    covered = (coverage > 0) if coverage is not None else (values > 0)
+    covered = ndimage.binary_closing(covered, structure=_CONN, iterations=1) | covered
+    spacing_mm = np.asarray(volume.spacing, float) * 1e3
+    out: list[StructureMetrics] = []
+    for cls, name in STRUCTURES.items():
+        truth_cls = (truth_labels == cls) & covered
+        if truth_cls.sum() < min_voxels:
+            continue
+        seg = segment(values, truth_labels, cls, covered, sigma_vox)
+        tl, nt = ndimage.label(truth_cls, structure=_CONN)
+        pl, _ = ndimage.label(seg, structure=_CONN)
+        for comp in range(1, nt + 1):
+            t = tl == comp
+            if t.sum() < min_voxels:
+                continue
+            overl = pl[t]
+            overl = overl[overl > 0]
+            p = pl == np.bincount(overl).argmax() if overl.size else np.zeros_like(t)
+            inter = np.count_nonzero(t & p)
+            dice = 2.0 * inter / (np.count_nonzero(t) + np.count_nonzero(p))
+            d = surface_distances(t, p, spacing_mm)
+            z, y, x = np.nonzero(t)
+            pts = np.stack([x, y, z], axis=1) * spacing_mm[None, :]
+            _, vecs = np.linalg.eigh(np.cov(pts.T))
+            axes = vecs.T[::-1]  # major axis first
+            st = principal_extents(t, axes, spacing_mm)
+            se = principal_extents(p, axes, spacing_mm) - st if p.any() else -st
+            out.append(
+                StructureMetrics(
+                    name=name,
+                    component=comp,
+                    dice=float(dice),
+                    hausdorff_mm=float(np.max(d)),
+                    hausdorff95_mm=float(np.percentile(d, 95)),
+                    asd_mm=float(np.mean(d)),
+                    size_true_mm=[float(v) for v in st],
+                    size_error_mm=[float(v) for v in se],
+                    voxels_true=int(t.sum()),
+                    voxels_est=int(p.sum()),
+                )
+            )
+    return out

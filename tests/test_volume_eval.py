@@ -1,0 +1,66 @@
+"""Reconstruction metrics (mlrecon.eval.volume) on synthetic volumes with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mlrecon.eval.volume import evaluate, otsu_threshold, resample_labels, surface_distances
+from mlrecon.geometry.transforms import make_T, so3_exp
+from mlrecon.runtime.messages import Volume
+
+
+def _phantom(shift_vox: float = 0.0, n: int = 48):
+    z, y, x = np.mgrid[0:n, 0:n, 0:n].astype(float)
+    labels = np.ones((n, n, n), np.uint8)
+    labels[(x - 24) ** 2 + (y - 24) ** 2 + (z - 20) ** 2 <= 8**2] = 2  # lesion
+    labels[((x - 10) ** 2 + (z - 36) ** 2 <= 3**2)] = 3  # vessel along y
+    rng = np.random.default_rng(0)
+    lx = x - shift_vox
+    est = np.where((lx - 24) ** 2 + (y - 24) ** 2 + (z - 20) ** 2 <= 8**2, 40.0, 140.0)
+    est[((lx - 10) ** 2 + (z - 36) ** 2 <= 3**2)] = 5.0
+    vals = np.clip(est + rng.normal(0, 8, est.shape), 1, 255).astype(np.uint8)
+    spacing = np.full(3, 0.0005)
+    return Volume(vals, spacing, np.zeros(3)), labels
+
+
+def test_perfect_reconstruction_scores_high() -> None:
+    vol, labels = _phantom()
+    m = {s.name: s for s in evaluate(vol, labels)}
+    assert set(m) == {"lesion", "vessel"}
+    assert m["lesion"].dice > 0.95 and m["vessel"].dice > 0.85
+    assert m["lesion"].asd_mm < 0.3
+    assert abs(m["lesion"].size_error_mm[0]) <= 1.0
+    np.testing.assert_allclose(m["lesion"].size_true_mm, 8.5, atol=0.6)  # 17 voxels of 0.5 mm
+
+
+def test_shift_lowers_dice_and_raises_distances() -> None:
+    vol, labels = _phantom(shift_vox=4.0)
+    m = {s.name: s for s in evaluate(vol, labels)}
+    assert m["lesion"].dice < 0.85
+    assert m["lesion"].asd_mm > 0.7
+    assert m["lesion"].hausdorff_mm >= 1.9  # 4 voxels = 2 mm
+
+
+def test_surface_distance_of_shifted_cube() -> None:
+    a = np.zeros((20, 20, 20), bool)
+    a[5:15, 5:15, 5:15] = True
+    b = np.roll(a, 2, axis=2)
+    d = surface_distances(a, b, np.array([1.0, 1.0, 1.0]))
+    assert d.max() == 2.0
+
+
+def test_otsu_separates_two_modes() -> None:
+    v = np.r_[np.full(500, 30.0), np.full(500, 200.0)]
+    t = otsu_threshold(v)
+    assert 30 < t < 200
+
+
+def test_resample_labels_through_pose() -> None:
+    labels = Volume(np.zeros((10, 12, 14), np.uint8), np.full(3, 0.001), np.array([0.01, 0.02, 0.03]))
+    labels.data[5, 6, 7] = 2
+    T = make_T(so3_exp(np.array([0.0, 0.0, np.pi / 2])), np.array([0.1, 0.0, 0.0]))
+    p_lab = labels.origin + np.array([7, 6, 5]) * 0.001
+    p_cam = T[:3, :3] @ p_lab + T[:3, 3]
+    target = Volume(np.zeros((5, 5, 5), np.uint8), np.full(3, 0.001), p_cam - 0.002)
+    out = resample_labels(labels, target, T)
+    assert out[2, 2, 2] == 2 and out.sum() == 2
