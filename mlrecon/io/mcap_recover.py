@@ -220,6 +220,11 @@ def _decompress(compression: str, data: bytes | memoryview, size: int, limit: in
                         break
                     pieces.append(piece)
                     got += len(piece)
+        elif compression == "lz4" and _lz4_content_size(data) == size and size <= 256 * len(data) + (1 << 20):
+            # The frame states the same size and lz4 cannot expand more than ~255x: one shot is safe, and
+            # several times faster than the bounded incremental path below.
+            pieces.append(lz4.frame.decompress(data))
+            got = len(pieces[0])
         elif compression == "lz4":
             d = lz4.frame.LZ4FrameDecompressor()
             # lz4 is ~10x slower when max_length is within a few kB of the output size: ask for twice as much
@@ -240,6 +245,13 @@ def _decompress(compression: str, data: bytes | memoryview, size: int, limit: in
     if got != size:
         raise Corrupt(f"chunk decompresses to {got} bytes, declares {size}")
     return pieces[0] if len(pieces) == 1 else b"".join(pieces)
+
+
+def _lz4_content_size(data: bytes | memoryview) -> int | None:
+    """The content size an LZ4 frame header declares, or None (no frame magic, or no size field)."""
+    if len(data) < 14 or bytes(data[:4]) != b"\x04\x22\x4d\x18" or not data[4] & 0x08:
+        return None
+    return int.from_bytes(bytes(data[6:14]), "little")
 
 
 def _parse_schema(c: _Cursor) -> _Schema:
