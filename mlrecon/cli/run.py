@@ -190,6 +190,10 @@ def run(args: argparse.Namespace) -> int:
         def warn(message: str) -> None:
             print(f"mlrecon: warning: {message}", file=sys.stderr)
 
+        def progress(count: int, last_ns: int | None) -> None:
+            at = f", log time {last_ns / 1e9:.1f} s" if last_ns is not None else ""
+            print(f"mlrecon: {count} messages{at}", file=sys.stderr)
+
         sched = Scheduler(
             graph,
             input_path=input_path,
@@ -199,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
             write_roots=roots,
             duration_s=args.duration,
             log=warn,
+            progress=None if args.json else progress,
         )
         signals.attach(sched)
         if not args.json:

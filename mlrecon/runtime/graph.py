@@ -23,7 +23,7 @@ ON_ERROR = ("stop", "skip", "restart")
 POLICIES = ("block", "drop-oldest", "latest")
 STATS_CHANNEL = "/runtime/stats"
 """Channel the runtime itself writes (per-stage StageStats); a stage may not write it."""
-MAX_NODES = 200_000
+MAX_NODES = 50_000
 """Upper bound on converted YAML nodes (alias expansion bombs stop here with a problem)."""
 
 _MAP_TAG = "tag:yaml.org,2002:map"

@@ -322,6 +322,7 @@ class Scheduler:
         duration_s: float | None = None,
         stats_interval_s: float = 1.0,
         log: Callable[[str], None] | None = None,
+        progress: Callable[[int, int | None], None] | None = None,
     ) -> None:
         if mode not in ("replay", "realtime", "live"):
             raise ValueError(f"mode {mode!r}")
@@ -337,6 +338,7 @@ class Scheduler:
         self.warnings: list[str] = []
         self.warning_count = 0
         self._log = log
+        self._progress = progress
         self._end = threading.Event()
         self._interrupted = False
         self._record = None if graph.record is None else set(graph.record)
@@ -489,6 +491,8 @@ class Scheduler:
         for pid in list(producers):
             refill(pid)
         stop = self._end
+        progress = self._progress
+        next_report = time.monotonic() + 2.0
         finishing = iter(self.graph.order)
         while True:
             if stop.is_set():
@@ -506,6 +510,11 @@ class Scheduler:
                         seq += 1
                 continue
             t, _, pid, channel, payload, raw = pop(heap)
+            if progress is not None and not self._count & 1023:
+                now = time.monotonic()
+                if now >= next_report:
+                    next_report = now + 2.0
+                    progress(self._count, self._last_t)
             if pid != -2:
                 refill(pid)
             targets = subs.get(channel)
