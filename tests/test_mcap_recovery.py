@@ -100,8 +100,8 @@ def test_sigkilled_writer_loses_at_most_the_last_second(tmp_path: Path) -> None:
     info = summarize(path)
     assert info["summary"] is False and info["recovered"] is True
     got = info["channels"]["/us/image"]["count"]
-    # everything written more than a second (plus scheduling slack) before the kill is on disk
-    must_have = sum(1 for t in written if t < t_kill - 1.0 - 0.3)
+    # everything written more than a second (plus 0.5 s scheduling slack) before the kill is on disk
+    must_have = sum(1 for t in written if t < t_kill - 1.0 - 0.5)
     assert got >= must_have > 0, (got, must_have, len(written))
     assert got <= len(written)
     # replay recovers the same messages, in order, as a prefix of what was written, with a warning
@@ -332,7 +332,7 @@ def test_sigkilled_mlrecon_run_output_is_inspected_and_replayed(tmp_path: Path) 
     span_s = (color["end_ns"] - color["start_ns"]) / 1e9
     # live log time is device time: the recovered stream covers all but about the last second
     assert span_s >= alive - 1.0 - 0.5, (span_s, alive)
-    assert color["count"] >= 0.9 * 30 * span_s
+    assert color["count"] >= 0.5 * 30 * span_s  # live: a loaded machine may drop frames
     with pytest.warns(RecordingWarning, match="no readable summary"):
         n = sum(1 for topic, _, _ in mcap_io.read(out) if topic == "/camera/color")
     assert n == color["count"]

@@ -50,10 +50,12 @@ from mlrecon.io.mcap_recover import MAGIC, McapSource, ReadReport, RecordingWarn
 from mlrecon.runtime import messages
 
 __all__ = [
+    "McapSource",
     "Recorder",
     "ReadReport",
     "RecordingWarning",
     "file_descriptor_set",
+    "open_recording",
     "read",
     "read_metadata",
     "read_raw",
