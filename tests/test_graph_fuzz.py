@@ -1,7 +1,11 @@
-"""Property test: the graph loader returns a graph or problems for any YAML-ish text, never raises."""
+"""Property test: the graph loader returns a graph or problems for any YAML-ish text, never raises.
+
+300 cases in the suite; ``MLRECON_FUZZ_CASES=10000 pytest tests/test_graph_fuzz.py`` runs a long campaign.
+"""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from hypothesis import HealthCheck, given, settings
@@ -74,7 +78,11 @@ texts = st.one_of(
 )
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(
+    max_examples=int(os.environ.get("MLRECON_FUZZ_CASES", "300")),
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 @given(
     texts,
     st.lists(st.sampled_from(["cam.rate=5", "x=1", "cam.rate=[", "seed=2", "probe.mesh=a"]), max_size=2),

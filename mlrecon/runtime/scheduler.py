@@ -216,7 +216,7 @@ class Runner:
         t0 = time.perf_counter()
         try:
             outs = self.stage.process(port, t, payload)
-            outs = outs if isinstance(outs, list) else list(outs)
+            outs = outs if isinstance(outs, list) else [] if outs is None else list(outs)
             self.check_outputs(outs)
         except Exception as e:  # noqa: BLE001 - the stage's failure policy decides
             st.latency(time.perf_counter() - t0)
@@ -228,7 +228,7 @@ class Runner:
 
     def finish(self) -> list[Out]:
         try:
-            outs = list(self.stage.finish())
+            outs = list(self.stage.finish() or ())
             self.check_outputs(outs)
         except Exception as e:  # noqa: BLE001
             self.handle(e, "(finish)", -1)

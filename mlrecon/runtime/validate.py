@@ -538,7 +538,7 @@ def validate_spec(
         settings["probe"] = {**probe, "mesh": _resolve(spec, ("probe", "mesh"), probe["mesh"])}
 
     if problems:
-        problems.sort(key=lambda p: (p.loc.file.startswith("--set"), p.loc.file, p.loc.line, p.loc.column))
+        problems.sort(key=_order)
         return None, problems
 
     # topological order (Kahn, ties in file order)
@@ -579,6 +579,12 @@ def validate_spec(
     return graph, []
 
 
+def _order(p: Problem) -> tuple[bool, str, int, int]:
+    """File problems by position first, then ``--set`` problems in argument order."""
+    cli = p.loc.file.startswith("--set")
+    return (cli, "" if cli else p.loc.file, p.loc.line, p.loc.column)
+
+
 def _port_of(ports: dict[str, str], channel: str) -> str:
     return next(p for p, c in ports.items() if c == channel)
 
@@ -597,7 +603,7 @@ def check(
     graph, more = validate_spec(spec, recording_channels, stages)
     problems += more
     if problems:
-        return None, problems
+        return None, sorted(problems, key=_order)
     return graph, []
 
 
