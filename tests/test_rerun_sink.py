@@ -146,11 +146,14 @@ def test_quad_and_volume_helpers() -> None:
     assert entity_path("/camera/color") == "camera/color"
 
 
-def test_unknown_payloads_are_counted_not_raised() -> None:
+def test_unknown_or_malformed_payloads_are_counted_not_raised() -> None:
     sink = RerunSink()
     sink.log("/weird", 0, object())
+    sink.log("/camera/color", 0, m.Image(np.zeros((4, 4, 2), np.uint8), "rgb8"))  # two channels for rgb8
+    sink.log("/camera/color", 1, m.Image(np.zeros((4, 4, 3), np.uint8), "rgb8"))
     sink.close()
     assert sink.skipped == {"/weird": 1}
+    assert sink.failed["/camera/color"][0] == 1 and sink.counts == {"/camera/color": 1}
 
 
 def test_view_writes_an_rrd_of_a_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

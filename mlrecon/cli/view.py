@@ -45,7 +45,8 @@ def view(
     Returns
     -------
     dict
-        ``{"recording", "rrd", "messages": {topic: n}, "not_shown": {topic: n}, "warnings": [...]}``.
+        ``{"recording", "rrd", "messages": {topic: n}, "not_shown": {topic: n}, "failed": {topic: {"count",
+        "error"}}, "warnings": [...]}``.
     """
     from mlrecon.runtime.rerun_sink import RerunSink
 
@@ -80,6 +81,7 @@ def view(
         "rrd": str(rrd_path) if rrd_path is not None else None,
         "messages": dict(sorted(sink.counts.items())),
         "not_shown": dict(sorted(sink.skipped.items())),
+        "failed": {t: {"count": n, "error": e} for t, (n, e) in sorted(sink.failed.items())},
         "warnings": list(src.report.warnings),
     }
 
@@ -109,4 +111,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"{total} messages on {len(result['messages'])} channels {where}")
         for topic, k in result["not_shown"].items():
             print(f"  {topic}: {k} messages of a type Rerun cannot show", file=sys.stderr)
+        for topic, f in result["failed"].items():
+            print(f"  {topic}: {f['count']} messages Rerun rejected ({f['error']})", file=sys.stderr)
     return 0

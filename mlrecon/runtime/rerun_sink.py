@@ -44,6 +44,7 @@ from mlrecon.runtime.blueprint import default_blueprint
 TIMELINE = "log_time"
 
 _POSE_PRIORITY = ("refined", "tracked", "truth")
+_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4}
 _SEGMENTATION_WORDS = ("mask", "label")
 
 
@@ -137,7 +138,8 @@ class RerunSink:
     Notes
     -----
     With neither ``spawn`` nor ``rrd_path`` the data stays in Rerun's in-memory buffer (useful in tests).
-    ``log`` never raises on payload content: a payload type it cannot show is counted in ``skipped``.
+    ``log`` never raises on payload content: a payload type it cannot show is counted in ``skipped``, a
+    payload Rerun rejects (a malformed image) in ``failed`` with its last error.
     """
 
     def __init__(
@@ -168,6 +170,7 @@ class RerunSink:
         self.rec.log("/", rr.ViewCoordinates.RDF, static=True)  # camera frame = world root, OpenCV axes
         self.counts: dict[str, int] = {}
         self.skipped: dict[str, int] = {}
+        self.failed: dict[str, tuple[int, str]] = {}  # topic -> (count, last error)
         self._calib: tuple[int, np.ndarray] | None = None  # (source rank, T_P_I)
         self._pose_entity: str | None = None
         self._pose_rank_seen = len(_POSE_PRIORITY) + 1
@@ -184,12 +187,20 @@ class RerunSink:
         if handler is None:
             self.skipped[topic] = self.skipped.get(topic, 0) + 1
             return
-        handler(self, topic, ent, payload)
+        try:
+            handler(self, topic, ent, payload)
+        except Exception as e:  # a malformed payload (wrong shape, NaN size) must not stop a run
+            n, _ = self.failed.get(topic, (0, ""))
+            self.failed[topic] = (n + 1, f"{type(e).__name__}: {e}")
+            return
         self.counts[topic] = self.counts.get(topic, 0) + 1
 
     # -----------------------------------------------------------------------------------------------------
     def _image(self, topic: str, ent: str, p: messages.Image) -> None:
         enc, data = p.encoding, np.asarray(p.data)
+        want = _CHANNELS.get(enc, 1)
+        if not (data.ndim == 2 and want == 1 or data.ndim == 3 and data.shape[2] == want) or 0 in data.shape:
+            raise ValueError(f"a {enc} image needs {want} channel(s), got shape {data.shape}")
         lowered = topic.lower()
         if enc == "32FC1":
             self.rec.log(ent, rr.DepthImage(data, meter=1.0))
