@@ -207,3 +207,42 @@ def test_signal_finishes_the_recording(tmp_path: Path, sig: int, code: int) -> N
         assert summary.statistics.message_count > 10
         topics = {ch.topic for ch in summary.channels.values()}
     assert {"/camera/color", "/camera/depth", "/slow", "/runtime/stats"} <= topics
+
+
+def test_sigkill_loses_at_most_about_a_second(tmp_path: Path) -> None:
+    from mlrecon.io.mcap_io import read_raw
+
+    g = write(tmp_path, LIVE)
+    out = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mlrecon", "run", str(g), "--live", "--no-input", "--output", str(out)],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not out.exists():
+            time.sleep(0.02)
+        t_open = time.monotonic()
+        time.sleep(2.0)
+        proc.kill()
+        t_kill = time.monotonic()
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    with pytest.warns(Warning, match="no readable summary"):
+        last = max(t for topic, _s, t, _d in read_raw(out) if topic == "/camera/color")
+    # log time runs with the wall clock from the start of the run (after the file was opened)
+    assert last / 1e9 >= (t_kill - t_open) - 1.6
+
+
+def test_rrd_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = make_recording(tmp_path / "in.mcap", n=5)
+    rrd = tmp_path / "run.rrd"
+    assert (
+        main(["run", str(write(tmp_path, PIPE)), "--input", str(rec), "--no-output", "--rrd", str(rrd)]) == 0
+    )
+    assert f"Rerun log in {rrd}" in capsys.readouterr().out
+    assert rrd.is_file() and rrd.stat().st_size > 100
