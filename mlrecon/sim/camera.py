@@ -21,9 +21,9 @@ sigma_z = 1.28 mm, in line with the Astra's specified +-1-3 mm at 1 m. The depth
 * outside the working range [0.3 m, 8 m].
 
 Colour: the render's flat shading times a per-frame exposure gain (1 +- 3 %, slow drift), plus per-pixel
-Gaussian read noise (1 DN) and shot noise (0.25 sqrt(DN), about 3 DN at mid-grey: what is left after
-the camera's own denoising), rounded to uint8. Depth and colour are registered
-(one K), as the Astra's depth-to-colour registration delivers.
+Gaussian read noise (0.8 DN) and shot noise (0.12 sqrt(DN); 1.6 DN in all at mid-grey: what is left after
+the camera's own denoising, and what keeps a 640x480 recording compressible), rounded to uint8. Depth and
+colour are registered (one K), as the Astra's depth-to-colour registration delivers.
 """
 
 from __future__ import annotations
@@ -57,6 +57,23 @@ def unit_rays(height: int, width: int, fx: float, cx: float, cy: float, fy: floa
     return out
 
 
+def incidence_angles(
+    normals: np.ndarray, K: np.ndarray, u0: int = 0, v0: int = 0, full: tuple[int, int] | None = None
+) -> np.ndarray:
+    """(h, w) float32 angle (rad) between each pixel's normal (h, w, 3) and its viewing ray.
+
+    For a crop, ``u0, v0`` is its corner in the image of intrinsics K and ``full`` = (W, H) that image's
+    size (the rays are then sliced from the full image's cached rays).
+    """
+    h, w = normals.shape[:2]
+    W, H = full if full is not None else (w + u0, h + v0)
+    ray = unit_rays(H, W, float(K[0, 0]), float(K[0, 2]), float(K[1, 2]), float(K[1, 1]))[
+        v0 : v0 + h, u0 : u0 + w
+    ]
+    cos_t = np.abs(np.einsum("ijk,ijk->ij", normals, ray))
+    return np.arccos(np.clip(cos_t, 0.0, 1.0)).astype(np.float32)
+
+
 @dataclasses.dataclass(frozen=True)
 class DepthNoiseModel:
     """Parameters of the structured-light depth model (see the module docstring); metres and radians."""
@@ -86,7 +103,13 @@ class DepthNoiseModel:
         return self.scale * s
 
     def apply(
-        self, depth: np.ndarray, normals: np.ndarray, K: np.ndarray, rng: np.random.Generator
+        self,
+        depth: np.ndarray,
+        normals: np.ndarray,
+        K: np.ndarray,
+        rng: np.random.Generator,
+        theta: np.ndarray | None = None,
+        sigma: np.ndarray | None = None,
     ) -> np.ndarray:
         """Turn a clean render into a sensor frame.
 
@@ -99,6 +122,10 @@ class DepthNoiseModel:
         K : ndarray
             (3, 3) intrinsics, pixels (rays for the incidence angle, focal length for the shadow width).
         rng : numpy.random.Generator
+        theta : ndarray, optional
+            (H, W) precomputed :func:`incidence_angles` (the simulator caches the static scene's).
+        sigma : ndarray, optional
+            (H, W) precomputed :meth:`sigma` of (depth, theta) (likewise cached for the static scene).
 
         Returns
         -------
@@ -110,17 +137,17 @@ class DepthNoiseModel:
         valid = z > 0
         # Incidence angle: between the normal and the ray towards the camera.
         f_px = float(K[0, 0])
-        ray = unit_rays(H, W, f_px, float(K[0, 2]), float(K[1, 2]), float(K[1, 1]))
-        cos_t = np.abs(np.einsum("ijk,ijk->ij", normals, ray))
-        theta = np.arccos(np.clip(cos_t, 0.0, 1.0))
-        noisy = (
-            z + rng.standard_normal((H, W)) * self.sigma(z, theta) + rng.normal(0.0, self.frame_offset_rms)
-        )
+        if theta is None:
+            theta = incidence_angles(normals, K)
+        if sigma is None:
+            sigma = self.sigma(z, theta)
+        noise = rng.standard_normal((H, W), dtype=np.float32)
+        noisy = z + noise * sigma + rng.normal(0.0, self.frame_offset_rms)
         holes = ~valid | (z < self.z_min) | (z > self.z_max)
         # Grazing angles.
         t0, t1 = np.deg2rad(self.theta_hole_start_deg), np.deg2rad(self.theta_hole_full_deg)
         p_graze = np.clip((theta - t0) / (t1 - t0), 0.0, 1.0)
-        holes |= rng.random((H, W)) < p_graze
+        holes |= rng.random((H, W), dtype=np.float32) < p_graze
         # Projector shadow: the projector sits `baseline` to the camera's +x, so a near surface at column e
         # shadows the far surface to its right over f*b*(1/z_near - 1/z_far) pixels. Vectorised over the
         # edges: every edge pixel spawns candidates up to the widest possible shadow.
@@ -152,8 +179,8 @@ class DepthNoiseModel:
         vj = np.abs(np.diff(zf, axis=0)) > self.edge_jump
         edge[1:] |= vj
         edge[:-1] |= vj
-        holes |= edge & (rng.random((H, W)) < self.edge_flicker)
-        holes |= rng.random((H, W)) < self.dropout
+        holes |= edge & (rng.random((H, W), dtype=np.float32) < self.edge_flicker)
+        holes |= rng.random((H, W), dtype=np.float32) < self.dropout
         q = np.round(noisy / self.quantum) * self.quantum
         return np.where(holes | (q <= 0), 0.0, q).astype(np.float32)
 
@@ -162,16 +189,18 @@ class DepthNoiseModel:
 class ColorNoiseModel:
     """Exposure and sensor noise of the colour camera (DN = 8-bit digital numbers)."""
 
-    read_dn: float = 1.0
-    shot: float = 0.25
+    read_dn: float = 0.8
+    shot: float = 0.12
     gain_rms: float = 0.03
 
     def apply(self, color: np.ndarray, gain: float, rng: np.random.Generator) -> np.ndarray:
         """(H, W, 3) uint8 clean colour, exposure ``gain`` -> (H, W, 3) uint8 noisy colour."""
-        c = color.astype(np.float32) * np.float32(gain)
-        noise = rng.standard_normal(c.shape, dtype=np.float32)
-        c += noise * np.sqrt(np.float32(self.read_dn**2) + np.float32(self.shot**2) * np.maximum(c, 0))
-        return np.clip(np.rint(c), 0, 255).astype(np.uint8)
+        lut = np.sqrt(self.read_dn**2 + self.shot**2 * np.arange(256) * gain).astype(np.float32)
+        c = color.astype(np.float32)
+        c *= np.float32(gain)
+        c += rng.standard_normal(c.shape, dtype=np.float32) * lut[color]
+        np.clip(c, 0, 255, out=c)
+        return np.rint(c, out=c).astype(np.uint8)
 
 
 def exposure_gains(n: int, rng: np.random.Generator, rms: float = 0.03, hz: float = 30.0) -> np.ndarray:

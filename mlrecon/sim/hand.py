@@ -12,24 +12,42 @@ import dataclasses
 
 import numpy as np
 
-from mlrecon.geometry.transforms import make_T
 from mlrecon.render.mesh import Mesh, make_box, make_cylinder, merge
 
 SKIN = (214, 160, 128)
 
 
-def segment(p0: np.ndarray, p1: np.ndarray, radius: float, segments: int = 10) -> Mesh:
-    """A cylinder of ``radius`` metres from point p0 to p1 (3,), with the ends slightly extended."""
-    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+_UNIT = make_cylinder(1.0, 0.0, 1.0, 10)
+
+
+def segments(p0: np.ndarray, p1: np.ndarray, radius: np.ndarray) -> Mesh:
+    """Cylinders from points p0 to p1 (K, 3) with radii (K,), metres, as one mesh (ends extended by 0.3 r).
+
+    Built by stretching and rotating one unit-cylinder template for all K segments at once.
+    """
+    p0, p1 = np.asarray(p0, float).reshape(-1, 3), np.asarray(p1, float).reshape(-1, 3)
+    r = np.asarray(radius, float).reshape(-1)
     d = p1 - p0
-    L = float(np.linalg.norm(d))
-    z = d / max(L, 1e-12)
-    a = np.array([1.0, 0, 0]) if abs(z[0]) < 0.9 else np.array([0, 1.0, 0])
+    L = np.linalg.norm(d, axis=1)
+    z = d / np.maximum(L, 1e-12)[:, None]
+    a = np.where((np.abs(z[:, 0]) < 0.9)[:, None], np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
     x = np.cross(a, z)
-    x /= np.linalg.norm(x)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
     y = np.cross(z, x)
-    cyl = make_cylinder(radius, -0.3 * radius, L + 0.3 * radius, segments)
-    return cyl.transformed(make_T(np.stack([x, y, z], axis=1), p0))
+    R = np.stack([x, y, z], axis=2)  # (K, 3, 3) columns
+    tv = _UNIT.vertices  # (n, 3), z in [0, 1]
+    local = np.empty((len(r), len(tv), 3))
+    local[:, :, 0] = tv[None, :, 0] * r[:, None]
+    local[:, :, 1] = tv[None, :, 1] * r[:, None]
+    local[:, :, 2] = tv[None, :, 2] * (L + 0.6 * r)[:, None] - 0.3 * r[:, None]
+    v = np.einsum("kij,knj->kni", R, local) + p0[:, None, :]
+    faces = _UNIT.faces[None] + (np.arange(len(r)) * len(tv))[:, None, None]
+    return Mesh(v.reshape(-1, 3), faces.reshape(-1, 3))
+
+
+def segment(p0: np.ndarray, p1: np.ndarray, radius: float) -> Mesh:
+    """One cylinder of ``radius`` metres from point p0 to p1 (3,) (see :func:`segments`)."""
+    return segments(np.asarray(p0)[None], np.asarray(p1)[None], np.array([radius]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +80,8 @@ class HandModel:
         """The hand in {P} for joint flexions ``flex`` (5, 3) radians (4 fingers + thumb, 3 joints each)."""
         hx, hy, gz = self.handle_x, self.handle_y, self.grip_z
         r = 0.0085
-        parts = [make_box((0.03, 0.024, 0.085), (hx + 0.012, hy + 0.012, gz - 0.005))]
+        palm = make_box((0.03, 0.024, 0.085), (hx + 0.012, hy + 0.012, gz - 0.005))
+        a, b, rad = [], [], []
         lengths = (0.042, 0.026, 0.02)
         for i in range(4):
             z = gz + 0.027 - i * 0.018
@@ -71,7 +90,9 @@ class HandModel:
             for j in range(3):
                 ang -= flex[i, j]
                 q = p + lengths[j] * (0.85 if i == 3 else 1.0) * np.array([np.cos(ang), np.sin(ang), 0.0])
-                parts.append(segment(p, q, r * (0.92 - 0.08 * j)))
+                a.append(p)
+                b.append(q)
+                rad.append(r * (0.92 - 0.08 * j))
                 p = q
         # Thumb on the -x side, pointing towards -y and up the handle a little.
         p = np.array([-hx + 0.004, hy + 0.014, gz + 0.015])
@@ -79,12 +100,16 @@ class HandModel:
         for j in range(2):
             ang += flex[4, j]
             q = p + 0.03 * np.array([0.3 * np.cos(ang), np.sin(ang), 0.25])
-            parts.append(segment(p, q, 0.0095))
+            a.append(p)
+            b.append(q)
+            rad.append(0.0095)
             p = q
         # Forearm: from the wrist (above the palm) away from the probe, nearly level with the phantom.
         wrist = np.array([hx * 0.4, hy + 0.02, gz - 0.05])
-        elbow = wrist + np.array([0.03, 0.24, -0.07])
-        parts.append(segment(wrist, elbow, 0.026, 12))
+        a.append(wrist)
+        b.append(wrist + np.array([0.03, 0.24, -0.07]))
+        rad.append(0.026)
+        parts = [palm, segments(np.array(a), np.array(b), np.array(rad))]
         return merge(parts).with_color(SKIN)
 
 

@@ -321,6 +321,7 @@ class Simulation:
         scene = FreehandScene(self.phantom, self.probe.mesh, self.K, c.width, c.height, self._rngs["scene"])
         self.scene = scene
         depth_model, color_model = DepthNoiseModel(), ColorNoiseModel()
+        sigma_bg = depth_model.sigma(scene.background.depth, scene.theta_bg).astype(np.float32)
         n_cam = max(int(np.floor(c.seconds * c.camera_hz - 1e-9)) + 1, 1)
         t_cam = np.arange(n_cam) / c.camera_hz
         gains = exposure_gains(n_cam, self._rngs["color"], color_model.gain_rms, c.camera_hz)
@@ -351,7 +352,15 @@ class Simulation:
                 if e.t0 <= t < e.t1:
                     slide = float(np.clip(min(t - e.t0, e.t1 - t) / 0.2, 0.0, 1.0))
             fr = scene.render(T_C_P, flex[k], slide)
-            depth = depth_model.apply(fr.result.depth, fr.result.normals, self.K, self._rngs["depth"])
+            # Depth noise std: cached for the static scene, recomputed only where the moving objects are.
+            sigma = sigma_bg.copy()
+            if fr.box is not None:
+                u0, v0, u1, v1 = fr.box
+                sl = (slice(v0, v1), slice(u0, u1))
+                sigma[sl] = depth_model.sigma(fr.result.depth[sl], fr.theta[sl])
+            depth = depth_model.apply(
+                fr.result.depth, fr.result.normals, self.K, self._rngs["depth"], fr.theta, sigma
+            )
             color = color_model.apply(fr.result.color, float(gains[k]), self._rngs["color"])
             active = [e.kind for e in self.faults if e.t0 <= t < e.t1]
             truth = {

@@ -17,6 +17,7 @@ from scipy import ndimage
 from mlrecon.geometry.transforms import invert, look_at, make_T, so3_exp
 from mlrecon.render.mesh import Mesh, make_box
 from mlrecon.render.rasterizer import RenderResult, composite, render_scene
+from mlrecon.sim.camera import incidence_angles
 from mlrecon.sim.hand import HandModel, occluder_mesh
 from mlrecon.sim.phantom import Phantom
 
@@ -37,12 +38,19 @@ class FrameRender:
         Visible probe pixels over the probe's pixels when nothing occludes it (0 if it is out of view).
     probe_pixels : int
         Pixels the probe would cover unoccluded.
+    theta : ndarray
+        (H, W) float32 incidence angle of every pixel, radians (for the depth noise).
+    box : tuple or None
+        (u0, v0, u1, v1) pixel box where the moving objects were drawn (outside it the frame is the static
+        render), None when they are off-screen.
     """
 
     result: RenderResult
     probe_mask: np.ndarray
     visible_fraction: float
     probe_pixels: int
+    theta: np.ndarray
+    box: tuple[int, int, int, int] | None = None
 
 
 class FreehandScene:
@@ -105,6 +113,7 @@ class FreehandScene:
         col = self.background.color.astype(np.float32)
         col[table_px] *= (1.0 + 0.06 * tex[table_px])[:, None]
         self.background.color = np.clip(col, 0, 255).astype(np.uint8)
+        self.theta_bg = incidence_angles(self.background.normals, self.K)
 
     def occluder_pose(self, T_C_P: np.ndarray, slide: float) -> np.ndarray:
         """T_C_O of the occluder between the camera and the probe; ``slide`` 1 = fully covering, 0 = out."""
@@ -161,6 +170,7 @@ class FreehandScene:
             bg.normals.copy(),
         )
         box = self._crop(items)
+        theta = self.theta_bg.copy()
         full = 0
         if box is not None:
             u0, v0, u1, v1 = box
@@ -182,7 +192,8 @@ class FreehandScene:
             res.face_id[sl] = merged.face_id
             res.object_id[sl] = merged.object_id
             res.normals[sl] = merged.normals
+            theta[sl] = incidence_angles(merged.normals, self.K, u0, v0, (self.width, self.height))
         mask = res.object_id == PROBE
         # The static scene can hide the probe too: visibility counts against the probe alone.
         vis = float(mask.sum()) / full if full else 0.0
-        return FrameRender(res, mask, vis, full)
+        return FrameRender(res, mask, vis, full, theta, box)
