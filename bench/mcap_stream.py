@@ -3,12 +3,14 @@
 Writes ``-o mb=N`` MB (default 400, ``--quick`` 60) of 640x480 mono8 frames (noise, so the bytes are real
 and barely compress) plus 30 Hz poses with :class:`mlrecon.io.mcap_io.Recorder`, then reads every message:
 
-* ``ours``: :func:`mlrecon.io.mcap_io.read_raw` through the summary (the normal path);
+* ``ours``: :func:`mlrecon.io.mcap_io.read_raw` through the summary (the normal path, CRCs checked);
+* ``ours_no_crc``: the same without chunk CRC checks (what the baseline does);
 * ``recovered``: the same file with its summary cut off (the crash-recovery scan, two passes);
 * ``mcap_lib``: the ``mcap`` package's ``SeekingReader.iter_messages(log_time_order=True)`` (baseline).
 
 For each: seconds, MB/s and the growth of resident memory over the pre-read level (sampled every 32
-messages). Ratios are ours / baseline from the same run. Streaming means growth stays at a few chunks
+messages); the indexed readers run twice in opposite orders (best time, worst memory kept). Ratios are
+throughput ours / baseline from the same run. Streaming means growth stays at a few chunks
 (tens of MB) while the file is hundreds of MB.
 """
 
@@ -27,7 +29,7 @@ import psutil
 from mcap.reader import make_reader
 
 from mlrecon.io.mcap_io import Recorder, read_raw
-from mlrecon.io.mcap_recover import RecordingWarning
+from mlrecon.io.mcap_recover import McapSource, RecordingWarning
 from mlrecon.runtime import messages as m
 
 FRAME = (480, 640)
@@ -85,8 +87,25 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
         written = generate(path, mb)
         write_s = time.perf_counter() - t0
         size = path.stat().st_size
-        ours = _measure("mlrecon read_raw (indexed)", lambda: read_raw(path), size)
-        lib = _measure("mcap SeekingReader (baseline)", lambda: _mcap_lib(path), size)
+        readers: dict[str, tuple[str, Callable[[], Iterator[Any]]]] = {
+            "ours": ("mlrecon read_raw (indexed, chunk CRCs checked)", lambda: read_raw(path)),
+            "ours_no_crc": (
+                "mlrecon McapSource (indexed, CRCs not checked, as the baseline)",
+                lambda: McapSource(path, validate_crcs=False).messages(),
+            ),
+            "mcap_lib": ("mcap SeekingReader (baseline)", lambda: _mcap_lib(path)),
+        }
+        # Two rounds in opposite orders; the best time and the worst memory growth of each are kept.
+        runs: dict[str, list[dict[str, Any]]] = {k: [] for k in readers}
+        for order in (list(readers), list(reversed(readers))):
+            for key in order:
+                label, fn = readers[key]
+                runs[key].append(_measure(label, fn, size))
+        best = {
+            k: {**min(v, key=lambda r: r["seconds"]), "rss_growth_mb": max(r["rss_growth_mb"] for r in v)}
+            for k, v in runs.items()
+        }
+        ours, lib = best["ours"], best["mcap_lib"]
         # the crash case: cut the summary and footer off (the last chunk stays complete)
         with open(path, "r+b") as f:
             f.truncate(size - 200)
@@ -99,9 +118,11 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
         "messages_written": written,
         "write_mb_per_s": round(size / 1e6 / write_s, 1),
         "ours": ours,
+        "ours_no_crc": best["ours_no_crc"],
         "recovered": rec,
         "mcap_lib": lib,
         "throughput_ratio_ours_vs_mcap_lib": round(lib["seconds"] / ours["seconds"], 2),
+        "throughput_ratio_ours_no_crc_vs_mcap_lib": round(lib["seconds"] / best["ours_no_crc"]["seconds"], 2),
         "throughput_ratio_recovered_vs_mcap_lib": round(lib["seconds"] / rec["seconds"], 2),
         "streams": ours["rss_growth_mb"] < 0.25 * size / 1e6 and rec["rss_growth_mb"] < 0.25 * size / 1e6,
         "all_messages_read": ours["messages"] == written == lib["messages"] and rec["messages"] == written,
