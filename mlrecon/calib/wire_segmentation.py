@@ -123,20 +123,28 @@ class SegmentationParams:
 
 
 def _shear(img: np.ndarray, sign: int, fill: int) -> np.ndarray:
-    """Shift row ``r`` by ``sign * r`` columns so that diagonals become columns; ``(H, W + H)``."""
+    """Shift row ``r`` right by ``r`` (``sign`` > 0) or ``H - 1 - r`` columns; ``(H, W + H)``.
+
+    Done with one flat reshape: writing rows of length ``W + H + 1`` and reading them back with length
+    ``W + H`` shifts row ``r`` by ``r``.
+    """
+    if sign < 0:
+        return _shear(img[::-1], 1, fill)[::-1]
     h, w = img.shape
-    out = np.full((h, w + h), fill, img.dtype)
-    rows = np.arange(h)[:, None]
-    cols = np.arange(w)[None, :] + (rows if sign > 0 else (h - 1 - rows))
-    out[rows, cols] = img
-    return out
+    n = w + h
+    p = np.full((h, n + 1), fill, img.dtype)
+    p[:, :w] = img
+    return p.ravel()[: h * n].reshape(h, n)
 
 
 def _unshear(sheared: np.ndarray, w: int, sign: int) -> np.ndarray:
-    h = sheared.shape[0]
-    rows = np.arange(h)[:, None]
-    cols = np.arange(w)[None, :] + (rows if sign > 0 else (h - 1 - rows))
-    return sheared[rows, cols]
+    """Inverse of :func:`_shear`: ``(H, W + H)`` -> ``(H, W)``."""
+    if sign < 0:
+        return _unshear(sheared[::-1], w, 1)[::-1]
+    h, n = sheared.shape
+    q = np.empty(h * (n + 1), sheared.dtype)
+    q[: h * n] = sheared.ravel()
+    return q.reshape(h, n + 1)[:, :w]
 
 
 def line_filter(img: np.ndarray, half: int, angle_deg: int, op: str) -> np.ndarray:
@@ -172,6 +180,31 @@ def disk(radius: int) -> np.ndarray:
     return (x * x + y * y) <= radius * radius
 
 
+def disk_filter(img: np.ndarray, radius: int, op: str) -> np.ndarray:
+    """Grey erosion (``"min"``) / dilation (``"max"``) by :func:`disk` as row-wise 1D filters.
+
+    The disk is a stack of horizontal segments (half-width ``floor(sqrt(r^2 - dy^2))`` at row offset
+    ``dy``): a 1D filter per distinct width, shifted by ``dy`` and combined; equal to the 2D filter.
+    """
+    f = ndimage.minimum_filter1d if op == "min" else ndimage.maximum_filter1d
+    comb = np.minimum if op == "min" else np.maximum
+    fill = 255 if op == "min" else 0
+    h = img.shape[0]
+    by_width: dict[int, np.ndarray] = {}
+    out = np.full(img.shape, fill, img.dtype)
+    for dy in range(-radius, radius + 1):
+        half = int(np.floor(np.sqrt(radius * radius - dy * dy) + 1e-9))
+        if half not in by_width:
+            by_width[half] = f(img, 2 * half + 1, axis=1, mode="constant", cval=fill)
+        row = by_width[half]
+        # out[r] combines row[r + dy]; rows beyond the image are neutral.
+        if dy >= 0:
+            out[: h - dy] = comb(out[: h - dy], row[dy:])
+        else:
+            out[-dy:] = comb(out[-dy:], row[: h + dy])
+    return out
+
+
 def morphological_filter(image: np.ndarray, params: SegmentationParams) -> np.ndarray:
     """Steps 1-2: bar top-hats in four directions, then a disk opening; ``(H, W)`` uint8, zero outside ROI."""
     img = np.asarray(image)
@@ -181,17 +214,24 @@ def morphological_filter(image: np.ndarray, params: SegmentationParams) -> np.nd
     roi = params.roi(w, h)
     if roi[2] <= roi[0] or roi[3] <= roi[1]:
         return np.zeros_like(img)
-    mask = _roi_mask(img.shape, roi)
-    work = img.astype(np.int16)
+    # Only the clip rectangle plus one bar length around it matters: process that crop.
     b = params.bar_px
+    x0, y0, x1, y1 = roi
+    cy0, cx0 = max(0, y0 - b - 1), max(0, x0 - b - 1)
+    cy1, cx1 = min(h, y1 + b + 1), min(w, x1 + b + 1)
+    crop_roi = (x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0)
+    mask = _roi_mask((cy1 - cy0, cx1 - cx0), crop_roi)
+    work = img[cy0:cy1, cx0:cx1].copy()
+    zero = np.zeros((), np.uint8)
     for angle in (0, 45, 90, 135):
-        eroded = np.where(mask, line_filter(work, b, angle, "min"), 0)
-        dilated = np.where(mask, line_filter(eroded, b, angle, "max"), 0)
-        work = np.maximum(work - dilated, 0)
-    fp = disk(params.circle_px)
-    eroded = np.where(mask, ndimage.grey_erosion(work, footprint=fp, mode="constant", cval=255), 0)
-    opened = np.where(mask, ndimage.grey_dilation(eroded, footprint=fp, mode="constant", cval=0), 0)
-    return opened.astype(np.uint8)
+        eroded = np.where(mask, line_filter(work, b, angle, "min"), zero)
+        dilated = np.where(mask, line_filter(eroded, b, angle, "max"), zero)
+        work = np.where(work > dilated, work - dilated, zero)
+    eroded = np.where(mask, disk_filter(work, params.circle_px, "min"), zero)
+    opened = np.where(mask, disk_filter(eroded, params.circle_px, "max"), zero)
+    out = np.zeros_like(img)
+    out[cy0:cy1, cx0:cx1] = opened
+    return out
 
 
 def threshold(work: np.ndarray, percent: float) -> np.ndarray:
@@ -230,12 +270,13 @@ def find_dots(image: np.ndarray, params: SegmentationParams) -> Dots:
     if n == 0:
         return Dots(np.zeros((0, 2)), np.zeros(0))
     idx = np.arange(1, n + 1)
-    weights = work.astype(float) / 255.0
-    total = ndimage.sum(weights, labels, idx)
-    grid = np.indices(work.shape)
-    rr, cc = grid[0], grid[1]
-    cy = ndimage.sum(weights * rr, labels, idx) / total
-    cx = ndimage.sum(weights * cc, labels, idx) / total
+    nz = labels > 0
+    lab = labels[nz]
+    weights = work[nz].astype(float) / 255.0
+    rows, cols = np.nonzero(nz)
+    total = np.bincount(lab, weights, n + 1)[1:]
+    cy = np.bincount(lab, weights * rows, n + 1)[1:] / total
+    cx = np.bincount(lab, weights * cols, n + 1)[1:] / total
     ok = (
         (cy >= y0 + MIN_WINDOW_DIST)
         & (cy < y1 - MIN_WINDOW_DIST)
@@ -245,11 +286,10 @@ def find_dots(image: np.ndarray, params: SegmentationParams) -> Dots:
     xy = np.column_stack([cx, cy])[ok]
     inten = np.asarray(total)[ok]
     if params.use_original_intensity and len(xy):
-        orig = np.asarray(image, float) / 255.0
-        lab_ok = idx[ok]
-        for k, lab in enumerate(lab_ok):
-            sel = labels == lab
-            d2 = (rr[sel] - xy[k, 1]) ** 2 + (cc[sel] - xy[k, 0]) ** 2
+        orig = np.asarray(image, float)[nz] / 255.0
+        for k, label in enumerate(idx[ok]):
+            sel = lab == label
+            d2 = (rows[sel] - xy[k, 1]) ** 2 + (cols[sel] - xy[k, 0]) ** 2
             inten[k] = orig[sel][d2 <= 9.0].sum()
     order = np.argsort(-inten, kind="stable")
     xy, inten = xy[order], inten[order]
