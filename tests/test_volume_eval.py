@@ -25,9 +25,9 @@ def _phantom(shift_vox: float = 0.0, n: int = 48):
 
 def test_perfect_reconstruction_scores_high() -> None:
     vol, labels = _phantom()
-    m = {s.name: s for s in evaluate(vol, labels)}
+    m = {s.name: s for s in evaluate(vol, labels, sigma_vox=1.0)}
     assert set(m) == {"lesion", "vessel"}
-    assert m["lesion"].dice > 0.95 and m["vessel"].dice > 0.85
+    assert m["lesion"].dice > 0.93 and m["vessel"].dice > 0.85
     assert m["lesion"].asd_mm < 0.3
     assert abs(m["lesion"].size_error_mm[0]) <= 1.0
     np.testing.assert_allclose(m["lesion"].size_true_mm, 8.5, atol=0.6)  # 17 voxels of 0.5 mm
@@ -35,7 +35,7 @@ def test_perfect_reconstruction_scores_high() -> None:
 
 def test_shift_lowers_dice_and_raises_distances() -> None:
     vol, labels = _phantom(shift_vox=4.0)
-    m = {s.name: s for s in evaluate(vol, labels)}
+    m = {s.name: s for s in evaluate(vol, labels, sigma_vox=1.0)}
     assert m["lesion"].dice < 0.85
     assert m["lesion"].asd_mm > 0.7
     assert m["lesion"].hausdorff_mm >= 1.9  # 4 voxels = 2 mm

@@ -27,7 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="labels are already in the volume's frame (no phantom pose needed)",
     )
-    p.add_argument("--sigma", type=float, default=1.0, help="smoothing before segmentation, voxels")
+    p.add_argument("--sigma", type=float, default=2.0, help="smoothing before segmentation, voxels")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 

@@ -5,12 +5,13 @@ Protocol (documented in docs/compounding.md):
 1. The truth label volume (simulator: phantom frame, labels 0..5) is resampled into the compounded volume's
    grid by nearest neighbour through ``T_vol_labels`` (for a simulated recording ``T_C_Phantom`` from
    /truth/phantom_pose), so both live voxel for voxel in one grid. Only voxels the reconstruction covers
-   (non-zero coverage, or non-zero value where no coverage is given) take part.
-2. The compounded volume is smoothed (Gaussian, ``sigma_vox``) and segmented per structure class (lesion,
-   vessel): the polarity (darker or brighter than tissue) comes from the class's mean intensity against the
-   tissue's, and the threshold is Otsu's between the class and tissue voxels near the structure.
-3. Connected components (26-connectivity) of the truth class and of the segmentation are matched: each
-   truth component takes the predicted component overlapping it most.
+   (non-zero coverage or a non-zero value, which hole filling gives the gaps between frames; cracks of
+   ``2 * close_vox`` voxels closed) take part.
+2. Each connected component (26-connectivity) of a truth structure class (lesion, vessel) is segmented in
+   its neighbourhood of the smoothed compounded volume (Gaussian, ``sigma_vox``): the polarity (darker or
+   brighter than the tissue around it; lesions may be either) and the threshold (halfway between the
+   median intensity inside the structure and in the tissue ring around it) come from the voxels there.
+3. The truth component is matched with the thresholded connected component overlapping it most.
 4. Per matched structure: Dice, Hausdorff distance (max and 95th percentile of the symmetric surface
    distances), average symmetric surface distance, and the size error along the truth component's principal
    axes (extent of each mask projected on the axes, estimate minus truth). Distances in mm.
@@ -136,26 +137,36 @@ class StructureMetrics:
         return dataclasses.asdict(self)
 
 
-def segment(
-    values: np.ndarray,
-    truth: np.ndarray,
-    cls: int,
+def segment_component(
+    smooth: np.ndarray,
+    truth_comp: np.ndarray,
+    tissue: np.ndarray,
     covered: np.ndarray,
-    sigma_vox: float,
     margin_vox: int = 6,
+    method: str = "midpoint",
 ) -> np.ndarray:
-    """Segment class ``cls`` in ``values`` (see module docstring, step 2). Returns a (Z, Y, X) bool mask."""
-    sm = ndimage.gaussian_filter(values.astype(np.float64), sigma_vox)
-    inside = (truth == cls) & covered
-    tissue = (truth == TISSUE) & covered
-    if not inside.any() or not tissue.any():
-        return np.zeros_like(covered)
-    near = ndimage.binary_dilation(truth == cls, structure=_CONN, iterations=margin_vox) & covered
-    sample = sm[near & (inside | tissue)]
-    thr = otsu_threshold(sample)
-    darker = sm[inside].mean() < sm[tissue].mean()
-    seg = (sm < thr) if darker else (sm > thr)
-    return seg & covered & (truth != 0)
+    """Segment one structure near its truth component (module docstring, step 2).
+
+    The polarity (darker or brighter than the tissue around it) and the threshold are computed from the
+    smoothed volume in the component's neighbourhood (dilated by ``margin_vox``): ``"midpoint"`` halfway
+    between the median inside the truth component and the median of the tissue ring around it (unbiased
+    under symmetric blur), ``"otsu"`` Otsu's threshold of the neighbourhood. The result is the thresholded
+    connected component overlapping the truth most, as a (Z, Y, X) bool mask.
+    """
+    near = ndimage.binary_dilation(truth_comp, structure=_CONN, iterations=margin_vox) & covered
+    ring = near & tissue & ~truth_comp
+    inside = truth_comp & covered
+    if not ring.any() or not inside.any():
+        return np.zeros_like(truth_comp)
+    m_in, m_ring = float(np.median(smooth[inside])), float(np.median(smooth[ring]))
+    thr = 0.5 * (m_in + m_ring) if method == "midpoint" else otsu_threshold(smooth[near & (inside | ring)])
+    darker = m_in < m_ring
+    seg = ((smooth < thr) if darker else (smooth > thr)) & near
+    lab, _ = ndimage.label(seg, structure=_CONN)
+    hit = lab[truth_comp & seg]
+    if hit.size == 0:
+        return np.zeros_like(truth_comp)
+    return lab == np.bincount(hit).argmax()
 
 
 def evaluate(
@@ -163,8 +174,9 @@ def evaluate(
     truth_labels: np.ndarray,
     *,
     coverage: np.ndarray | None = None,
-    sigma_vox: float = 1.0,
+    sigma_vox: float = 2.0,
     min_voxels: int = 20,
+    close_vox: int = 1,
 ) -> list[StructureMetrics]:
     """Per-structure metrics of ``volume`` against labels already on its grid (:func:`resample_labels`)."""
     values = np.asarray(volume.data)
@@ -172,24 +184,25 @@ def evaluate(
         raise UserError(
             f"truth labels of shape {truth_labels.shape} do not match the volume's {values.shape}"
         )
-    covered = (coverage > 0) if coverage is not None else (values > 0)
-    covered = ndimage.binary_closing(covered, structure=_CONN, iterations=1) | covered
+    # Hit voxels, and voxels that hole filling gave a value (frames sweep farther apart than a voxel).
+    covered = values > 0
+    if coverage is not None:
+        covered |= coverage > 0
+    covered = ndimage.binary_closing(covered, structure=_CONN, iterations=close_vox) | covered
     spacing_mm = np.asarray(volume.spacing, float) * 1e3
+    smooth = ndimage.gaussian_filter(values.astype(np.float64), sigma_vox)
+    tissue = (truth_labels == TISSUE) & covered
     out: list[StructureMetrics] = []
     for cls, name in STRUCTURES.items():
         truth_cls = (truth_labels == cls) & covered
         if truth_cls.sum() < min_voxels:
             continue
-        seg = segment(values, truth_labels, cls, covered, sigma_vox)
         tl, nt = ndimage.label(truth_cls, structure=_CONN)
-        pl, _ = ndimage.label(seg, structure=_CONN)
         for comp in range(1, nt + 1):
             t = tl == comp
             if t.sum() < min_voxels:
                 continue
-            overl = pl[t]
-            overl = overl[overl > 0]
-            p = pl == np.bincount(overl).argmax() if overl.size else np.zeros_like(t)
+            p = segment_component(smooth, t, tissue, covered)
             inter = np.count_nonzero(t & p)
             dice = 2.0 * inter / (np.count_nonzero(t) + np.count_nonzero(p))
             d = surface_distances(t, p, spacing_mm)
