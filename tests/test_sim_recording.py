@@ -237,3 +237,17 @@ def test_cli_simulate_json_and_errors(tmp_path: Path, capsys: pytest.CaptureFixt
         == 2
     )
     assert "too short" in capsys.readouterr().err
+
+
+def test_inspect_digests_identical(
+    rec: tuple[Path, dict], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, _ = rec
+    again = tmp_path / "again.mcap"
+    write_recording(SimConfig(phantom="B", mode="back-and-forth", seed=3, **SMALL), again, write_labels=False)
+    digests_ = []
+    for p in (out, again):
+        assert main(["inspect", str(p), "--json"]) == 0
+        info = json.loads(capsys.readouterr().out)
+        digests_.append({k: v["sha256"] for k, v in info["channels"].items()})
+    assert digests_[0] == digests_[1] and len(digests_[0]) >= 15

@@ -104,3 +104,27 @@ def test_wire_intersections_on_plane() -> None:
     uv = wire_intersections(T, ph.wires)
     # Wire 7 runs at x = 30 mm, z = 20 mm: u = 300, v = 100. Wire 8 goes from x 55 to 35 over y 0-40: x = 45.
     assert np.allclose(uv[0], [300, 100]) and np.allclose(uv[1], [450, 100])
+
+
+def test_mlrecon_run_on_simulated_camera(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from mlrecon.cli import main
+    from mlrecon.io.mcap_io import read
+
+    g = tmp_path / "sim.yaml"
+    g.write_text(
+        "stages:\n"
+        "  - name: sim\n"
+        "    uses: source.sim\n"
+        "    outputs: {color: /camera/color, depth: /camera/depth, us_image: /us/image,\n"
+        "              truth_probe_pose: /truth/probe_pose}\n"
+        "    params: {seconds: 0.5, resolution: 96x72, seed: 2}\n"
+    )
+    out = tmp_path / "out.mcap"
+    assert main(["run", str(g), "--output", str(out), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["exit_code"] == 0
+    topics = {t for t, _, _ in read(out)}
+    assert {"/camera/color", "/camera/depth", "/us/image", "/truth/probe_pose"} <= topics
+    assert "/truth/labels" not in topics  # unwired ports are not emitted
