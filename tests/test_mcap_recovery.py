@@ -336,3 +336,21 @@ def test_sigkilled_mlrecon_run_output_is_inspected_and_replayed(tmp_path: Path) 
     with pytest.warns(RecordingWarning, match="no readable summary"):
         n = sum(1 for topic, _, _ in mcap_io.read(out) if topic == "/camera/color")
     assert n == color["count"]
+
+
+def test_unchunked_foreign_file_is_read_by_scanning(tmp_path: Path) -> None:
+    path = tmp_path / "flat.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, use_chunking=False)
+        w.start()
+        sid = w.register_schema("mlrecon.Scalar", "protobuf", mcap_io.file_descriptor_set(m.PbScalar))
+        cid = w.register_channel("/x", "protobuf", sid)
+        for t in [3, 1, 2, 5, 4]:
+            w.add_message(cid, t, m.encode(m.Scalar(float(t)), t)[1], t)
+        w.finish()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RecordingWarning)
+        src = McapSource(path)
+        got = [(t, p.value) for _, t, p in mcap_io.read(src)]  # type: ignore[attr-defined]
+    assert got == [(t, float(t)) for t in range(1, 6)]
+    assert src.report.out_of_order == {"/x": 3}

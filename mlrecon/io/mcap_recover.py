@@ -46,6 +46,7 @@ _CHUNK_FIXED = struct.Struct("<QQQI")
 _COMPRESSIONS = ("", "zstd", "lz4")
 _SCAN_BLOCK = 1 << 20
 _DECOMPRESS_PIECE = 16 << 20
+_RUN_BYTES = 8 << 20
 
 
 class RecordingWarning(UserWarning):
@@ -369,6 +370,11 @@ class McapSource:
             return False
         if foot_at - summary_start > 1 << 31:
             return False
+        # The summary section starts right after the Data End record: a cheap check that the footer's
+        # offset is real before reading anything it points to.
+        f.seek(summary_start - 13)
+        if summary_start < len(MAGIC) + 13 or f.read(9) != _REC_HEAD.pack(OP_DATA_END, 4):
+            return False
         f.seek(summary_start)
         summary = f.read(foot_at - summary_start)
         if summary_crc:
@@ -444,8 +450,8 @@ class McapSource:
                 pos = nxt
                 continue
             op, length = rec
-            if op != OP_MESSAGE and run is not None:
-                self.chunks.append(run)
+            if run is not None and (op != OP_MESSAGE or run.length + 9 + length > _RUN_BYTES):
+                self.chunks.append(run)  # runs of top-level messages are read back in pieces of <= 8 MiB
                 run = None
             if not self._next_is_plausible(f, pos + 9 + length):
                 nxt = self._resync(f, pos + 1)
@@ -611,6 +617,8 @@ class McapSource:
         n = c.u64()
         if c.pos + n != length:
             raise Corrupt("chunk records do not fill the chunk record")
+        if n > self.max_chunk_bytes:
+            raise Corrupt(f"chunk holds {n} compressed bytes, over the {self.max_chunk_bytes}-byte limit")
         f.seek(pos + 9 + c.pos)
         records = _decompress(comp, f.read(n), usize, self.max_chunk_bytes)
         if self.validate_crcs and crc and zlib.crc32(records) != crc:
