@@ -43,7 +43,7 @@ class ICGConfig:
     region_sigma_min_px: float = 1.0
     region_weight: float = 0.2
     use_region: bool = True
-    occlusion_m: float = 0.01
+    occlusion_m: float = 0.004
     tikhonov_rot: float = 10.0
     tikhonov_trans: float = 1.0e3
     hist_bits: int = 4

@@ -12,29 +12,36 @@ from mlrecon.render.mesh import Mesh, load_stl, make_linear_probe, probe_frame_f
 from mlrecon.runtime.stage import Stage, StageConfigError, StageContext
 
 
-def probe_mesh_in_P(path: str | Path | None) -> Mesh:
+def probe_mesh_in_P(path: str | Path | None, frame: str = "auto") -> Mesh:
     """The probe mesh in {P}, metres.
 
     ``None`` gives the simulator's default generated probe (:func:`make_linear_probe`, already in {P}).
     A file is read as STL in millimetres and moved into {P} with
-    :func:`mlrecon.render.mesh.probe_frame_from_mesh` (the rule the simulator uses for ``--probe-mesh``).
+    :func:`mlrecon.render.mesh.probe_frame_from_mesh` (the rule the simulator uses for ``--probe-mesh``), or
+    taken as it is with ``frame="as-is"`` (the simulator's ``--probe-mesh-frame as-is``).
     """
     if path is None:
         return make_linear_probe()
     mesh = load_stl(path)
+    if frame == "as-is":
+        return mesh
     return mesh.transformed(invert(probe_frame_from_mesh(mesh)))
 
 
 def probe_mesh_from_context(context: StageContext) -> Mesh:
-    """The mesh named by the top-level ``probe.mesh`` setting (resolved against the graph's folder)."""
+    """The mesh named by the top-level ``probe.mesh`` setting (resolved against the graph's folder), in {P}
+    by the rule named by ``probe.mesh_frame`` (``auto``, the default, or ``as-is``)."""
     p = context.setting("probe.mesh")
+    frame = context.setting("probe.mesh_frame", "auto")
+    if frame not in ("auto", "as-is"):
+        raise StageConfigError(f"probe.mesh_frame: expected 'auto' or 'as-is', got {frame!r}")
     if p is None:
         return make_linear_probe()
     path = context.resolve_path(p)
     if not path.is_file():
         raise StageConfigError(f"probe.mesh: {path} is not a file (expected an STL of the probe in mm)")
     try:
-        return probe_mesh_in_P(path)
+        return probe_mesh_in_P(path, frame)
     except Exception as e:  # a broken STL: one sentence
         raise StageConfigError(f"probe.mesh: {path} could not be read as an STL probe mesh ({e})") from None
 

@@ -1,0 +1,320 @@
+"""Markerless tracking chain: speed of track.icg and segment.reference, first pose, accuracy, recovery.
+
+Options (``-o KEY=VALUE``):
+
+* ``mode=speed`` (default): one simulated 640x480 linear scan (``seconds``, default 10; 4 with --quick);
+  median and p99 per-frame wall time of ``track.icg`` and ``segment.reference`` called directly, the wall
+  time of the first global search, and the stream time from the first frame to the first valid tracked
+  pose. Baseline in the same run: the global search (tracking by detection) per frame, so the ratio says
+  how much the frame-to-frame tracker saves; and the 30 Hz frame budget.
+* ``mode=accuracy``: the whole chain (segment -> track -> detect -> reinit, through ``mlrecon run``) on
+  ``seeds`` (default 5) simulated scans per scan mode (linear, back-and-forth, spiral; phantom A), metrics
+  of /probe/pose/tracked against /truth/probe_pose as mean and std; false alarms (diverged checks after
+  the first pose) per minute on these clean scans.
+* ``mode=recovery``: the chain on fault scans (``faults`` = occlusion,out-of-view,rapid, ``trials``
+  default 10, cycling through them): whether the detector fired and whether tracking was back (valid,
+  within 5 mm and 5 deg of the truth) within 1 s of the probe being visible again.
+
+Other options: ``seconds``, ``seeds``, ``trials``, ``first_seed`` (default 100: seeds unlike the tests'),
+``resolution`` (default 640x480), ``keep`` (keep the recordings in ``workdir``).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+CHAIN_YAML = """\
+stages:
+  - name: segment
+    uses: segment.reference
+    inputs: {color: /camera/color, depth: /camera/depth, calibration: /camera/calibration}
+    outputs: {mask: /probe/mask}
+  - name: track
+    uses: track.icg
+    inputs: {color: /camera/color, depth: /camera/depth, calibration: /camera/calibration,
+             reinit: /probe/pose/reinit, divergence: /probe/divergence}
+    outputs: {tracked: /probe/pose/tracked, raw: /probe/pose/raw}
+  - name: detect
+    uses: detect.divergence
+    inputs: {mask: /probe/mask, depth: /camera/depth, calibration: /camera/calibration, pose: /probe/pose/raw}
+    outputs: {divergence: /probe/divergence}
+  - name: reinit
+    uses: reinit.global
+    inputs: {divergence: /probe/divergence, mask: /probe/mask, color: /camera/color, depth: /camera/depth,
+             calibration: /camera/calibration}
+    outputs: {pose: /probe/pose/reinit}
+"""
+METRICS = ("APE_mm", "ARE_deg", "MD_mm", "MRE_deg", "FDR_pct", "ADR_pct", "TD_mm")
+
+
+def _mlrecon(*args: str) -> None:
+    r = subprocess.run([sys.executable, "-m", "mlrecon", *args], cwd=REPO, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"mlrecon {' '.join(args)} failed: {r.stderr.strip()[-2000:]}")
+
+
+def simulate(out: Path, mode: str, seed: int, seconds: float, resolution: str, faults: str = "") -> Path:
+    args = [
+        "simulate",
+        "--mode",
+        mode,
+        "--phantom",
+        "A",
+        "--seconds",
+        str(seconds),
+        "--seed",
+        str(seed),
+        "--resolution",
+        resolution,
+        "--no-labels",
+        "--out",
+        str(out),
+    ]
+    if faults:
+        args += ["--faults", faults]
+    _mlrecon(*args)
+    return out
+
+
+def run_chain(rec: Path, out: Path, workdir: Path) -> Path:
+    yaml = workdir / "chain.yaml"
+    if not yaml.exists():
+        yaml.write_text(CHAIN_YAML)
+    _mlrecon("run", str(yaml), "--input", str(rec), "--output", str(out))
+    return out
+
+
+def _poses(path: Path, channel: str) -> Any:
+    from mlrecon.cli.eval_poses import load_pose_series
+
+    return load_pose_series(path, channel)
+
+
+def _checks(path: Path) -> list[tuple[int, Any]]:
+    from mlrecon.io.mcap_io import read
+
+    return [(t, p) for _c, t, p in read(path, ["/probe/divergence"])]
+
+
+def _speed(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
+    from mlrecon.io.mcap_io import read
+    from mlrecon.runtime.stage import StageContext
+    from mlrecon.stages.reinit import GlobalReinit
+    from mlrecon.stages.segment import ReferenceSegmenter
+    from mlrecon.stages.track import ICGTrackStage
+    from mlrecon.track.global_search import global_search
+
+    seconds = float(opts.get("seconds", 4 if opts.get("quick") else 10))
+    rec = simulate(
+        workdir / "speed.mcap",
+        "linear",
+        int(opts.get("first_seed", 100)),
+        seconds,
+        str(opts.get("resolution", "640x480")),
+    )
+
+    def make(cls: Any, name: str) -> Any:
+        st = cls(
+            {k: p.default for k, p in cls.params.items()},
+            StageContext(name, np.random.default_rng(0), cache_dir=REPO / ".mlrecon-cache"),
+        )
+        st.setup()
+        return st
+
+    track, seg, reinit = (
+        make(ICGTrackStage, "track"),
+        make(ReferenceSegmenter, "segment"),
+        make(GlobalReinit, "r"),
+    )
+    t_track, t_seg, t_search = [], [], []
+    first_frame = first_pose = None
+    first_search_s = float("nan")
+    frames: dict[int, dict[str, Any]] = {}
+    for topic, t, p in read(rec, ["/camera/calibration", "/camera/color", "/camera/depth"]):
+        if topic == "/camera/calibration":
+            for st in (track, seg, reinit):
+                st.process("calibration", t, p)
+            continue
+        port = "color" if topic == "/camera/color" else "depth"
+        frames.setdefault(t, {})[port] = p
+        if len(frames[t]) < 2:
+            continue
+        fr = frames.pop(t)
+        first_frame = t if first_frame is None else first_frame
+        c, d = fr["color"], fr["depth"]
+        s0 = time.perf_counter()
+        seg.process("depth", t, d)
+        mask = list(seg.process("color", t, c))[0].payload
+        t_seg.append(time.perf_counter() - s0)
+        if not track.tracker or not track.tracker.tracking:
+            s0 = time.perf_counter()
+            res = global_search(reinit.vm, reinit.mesh, mask.data, d.data, c.data, reinit.K)
+            dt = time.perf_counter() - s0
+            t_search.append(dt)
+            if np.isnan(first_search_s):
+                first_search_s = dt
+            if res.T is not None and res.score >= reinit.pv["min_score"]:
+                track.process("color", t, c)
+                track.process("depth", t, d)
+                track.reset_to(res.T, c.data, d.data)
+                first_pose = t if first_pose is None else first_pose
+            continue
+        s0 = time.perf_counter()
+        track.process("color", t, c)
+        track.process("depth", t, d)
+        t_track.append(time.perf_counter() - s0)
+        if len(t_search) < 10 and len(t_track) % 10 == 0:  # baseline: tracking by detection
+            s0 = time.perf_counter()
+            global_search(reinit.vm, reinit.mesh, mask.data, d.data, c.data, reinit.K)
+            t_search.append(time.perf_counter() - s0)
+    tt, ts = np.array(t_track), np.array(t_seg)
+    med_track = float(np.median(tt)) if tt.size else float("nan")
+    return {
+        "scan": {"mode": "linear", "seconds": seconds, "resolution": opts.get("resolution", "640x480")},
+        "track_icg_ms": {
+            "median": med_track * 1e3,
+            "p99": float(np.percentile(tt, 99)) * 1e3 if tt.size else None,
+            "frames": int(tt.size),
+        },
+        "track_icg_hz_median": 1.0 / med_track if tt.size else None,
+        "segment_reference_ms": {
+            "median": float(np.median(ts)) * 1e3,
+            "p99": float(np.percentile(ts, 99)) * 1e3,
+            "frames": int(ts.size),
+        },
+        "segment_reference_hz_median": 1.0 / float(np.median(ts)),
+        "first_search_wall_s": first_search_s,
+        "first_pose_stream_s": (first_pose - first_frame) * 1e-9 if first_pose is not None else None,
+        "global_search_ms_median": float(np.median(t_search)) * 1e3 if t_search else None,
+        "ratio_track_vs_search_per_frame": float(np.median(t_search)) / med_track
+        if t_search and tt.size
+        else None,
+        "ratio_track_vs_30hz_budget": med_track / (1 / 30.0) if tt.size else None,
+    }
+
+
+def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
+    from mlrecon.eval.poses import pose_metrics, summarize
+
+    seeds = int(opts.get("seeds", 2 if opts.get("quick") else 5))
+    seconds = float(opts.get("seconds", 5 if opts.get("quick") else 10))
+    first = int(opts.get("first_seed", 100))
+    out: dict[str, Any] = {"seconds": seconds, "seeds": list(range(first, first + seeds)), "modes": {}}
+    alarms, minutes = 0, 0.0
+    for mode in str(opts.get("modes", "linear,back-and-forth,spiral")).split(","):
+        runs = []
+        for seed in range(first, first + seeds):
+            rec = simulate(
+                workdir / f"{mode}_{seed}.mcap", mode, seed, seconds, str(opts.get("resolution", "640x480"))
+            )
+            res = run_chain(rec, workdir / f"{mode}_{seed}.out.mcap", workdir)
+            m = pose_metrics(_poses(res, "/probe/pose/tracked"), _poses(rec, "/truth/probe_pose"))
+            checks = _checks(res)
+            first_valid = next((t for t, c in checks if c.valid and not c.diverged), None)
+            fa = sum(1 for t, c in checks if c.diverged and first_valid is not None and t > first_valid)
+            alarms += fa
+            minutes += seconds / 60.0
+            m["false_alarms"] = fa
+            runs.append(m)
+            if not opts.get("keep"):
+                rec.unlink(missing_ok=True)
+                res.unlink(missing_ok=True)
+        out["modes"][mode] = {"summary": summarize(runs, (*METRICS, "missing_pct")), "runs": runs}
+    out["false_alarms_per_min"] = alarms / minutes if minutes else None
+    out["goal"] = "APE_mm < 1.5 and ARE_deg < 1 per mode"
+    return out
+
+
+def _recovery(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
+    from mlrecon.eval.poses import interpolate_truth
+    from mlrecon.geometry.transforms import rotation_angle
+    from mlrecon.io.mcap_io import read, read_metadata
+
+    faults = str(opts.get("faults", "occlusion,out-of-view,rapid")).split(",")
+    trials = int(opts.get("trials", 3 if opts.get("quick") else 10))
+    seconds = float(opts.get("seconds", 8 if opts.get("quick") else 10))
+    first = int(opts.get("first_seed", 100))
+    results = []
+    for k in range(trials):
+        fault = faults[k % len(faults)]
+        seed = first + k
+        rec = simulate(
+            workdir / f"fault_{k}.mcap",
+            "linear",
+            seed,
+            seconds,
+            str(opts.get("resolution", "640x480")),
+            fault,
+        )
+        res = run_chain(rec, workdir / f"fault_{k}.out.mcap", workdir)
+        events = json.loads(read_metadata(rec)["scene"].get("fault_events", "[]"))
+        vis = [(t, float(p.value)) for _c, t, p in read(rec, ["/truth/probe_visibility"])]
+        est, truth = _poses(res, "/probe/pose/tracked"), _poses(rec, "/truth/probe_pose")
+        Tt, ok = interpolate_truth(truth, est.t_ns)
+        good = ok & est.valid
+        e = np.linalg.norm(est.T[:, :3, 3] - Tt[:, :3, 3], axis=1)
+        a = np.degrees(rotation_angle(np.swapaxes(est.T[:, :3, :3], 1, 2) @ Tt[:, :3, :3]))
+        good &= (e < 0.005) & (a < 5.0)
+        checks = _checks(res)
+        for ev in events:
+            t1 = int(ev["t1"] * 1e9)
+            t0 = int(ev["t0"] * 1e9)
+            t_vis = next((t for t, v in vis if t >= t1 and v > 0.5), t1)
+            fired = any(c.diverged for t, c in checks if t0 <= t <= t_vis + 1_000_000_000)
+            back = next((int(t) for t, g in zip(est.t_ns, good, strict=True) if g and t >= t_vis), None)
+            lost_accuracy = bool(np.any(~good[(est.t_ns >= t0) & (est.t_ns < t_vis)]))
+            recovered = back is not None and back - t_vis <= 1_000_000_000
+            results.append(
+                {
+                    "trial": k,
+                    "fault": ev["kind"],
+                    "seed": seed,
+                    "t0_s": ev["t0"],
+                    "t1_s": ev["t1"],
+                    "visible_again_s": t_vis * 1e-9,
+                    "detector_fired": fired,
+                    "tracking_lost": lost_accuracy,
+                    "back_after_s": (back - t_vis) * 1e-9 if back is not None else None,
+                    "recovered": recovered,
+                    "passed": recovered and (fired or not lost_accuracy),
+                }
+            )
+        if not opts.get("keep"):
+            rec.unlink(missing_ok=True)
+            res.unlink(missing_ok=True)
+    return {
+        "trials": trials,
+        "events": results,
+        "passed": sum(r["passed"] for r in results),
+        "of": len(results),
+        "goal": "detector fires and tracking back within 1 s, 10 of 10",
+    }
+
+
+def run(options: dict[str, Any]) -> dict[str, Any]:
+    mode = str(options.get("mode", "speed"))
+    keep = options.get("keep")
+    with tempfile.TemporaryDirectory(prefix="bench_track_") as tmp:
+        workdir = Path(str(keep)) if keep and keep not in ("1", "true") else Path(tmp)
+        workdir.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        if mode == "speed":
+            res = _speed(options, workdir)
+        elif mode == "accuracy":
+            res = _accuracy(options, workdir)
+        elif mode == "recovery":
+            res = _recovery(options, workdir)
+        else:
+            raise ValueError(f"mode must be speed, accuracy or recovery, got {mode!r}")
+        res["bench_wall_s"] = time.perf_counter() - t0
+        res["mode"] = mode
+        return res
