@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import time
 import warnings
 from pathlib import Path
@@ -245,7 +246,6 @@ def test_write_encoded_passes_foreign_schemas_through(tmp_path: Path) -> None:
 
 def test_streaming_stream_target_and_dropped_recorder(tmp_path: Path) -> None:
     import gc
-    import io
 
     buf = io.BytesIO()
     rec = mcap_io.Recorder(buf, flush_interval_s=None)
@@ -258,3 +258,41 @@ def test_streaming_stream_target_and_dropped_recorder(tmp_path: Path) -> None:
     del rec2
     gc.collect()
     assert McapSource(path).report.summary  # finalised on collection
+
+
+class _FullDisk(io.BytesIO):
+    """A stream that fails like a full disk once it holds ``limit`` bytes."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__()
+        self.limit = limit
+
+    def write(self, data: bytes) -> int:  # type: ignore[override]
+        if self.tell() + len(data) > self.limit:
+            raise OSError(28, "No space left on device")
+        return super().write(data)
+
+
+def test_write_error_stops_the_recording_with_one_sentence_and_leaves_it_recoverable(tmp_path: Path) -> None:
+    stream = _FullDisk(20_000)
+    rec = mcap_io.Recorder(stream, chunk_size=2_000, flush_interval_s=None)
+    with pytest.raises(mcap_io.RecordingError, match="No space left on device") as e:
+        for i in range(10_000):
+            rec.write("/x", i, m.Image(np.full((16, 16), i % 256, np.uint8)))
+    assert "\n" not in str(e.value) and isinstance(e.value, UserError)
+    with pytest.raises(mcap_io.RecordingError):
+        rec.write("/x", 0, m.Scalar(1))
+    rec.close()  # no second error
+    path = tmp_path / "full.mcap"
+    path.write_bytes(stream.getvalue())
+    got = quiet_read_all(path)
+    assert 0 < len(got) < 10_000
+    assert [t for _, t, _ in got] == list(range(len(got)))
+    with pytest.raises(UserError, match="cannot create the recording"):
+        mcap_io.Recorder(tmp_path)  # a folder
+
+
+def quiet_read_all(path: Path) -> list[tuple[str, int, object]]:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RecordingWarning)
+        return list(mcap_io.read(path))

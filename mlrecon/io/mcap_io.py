@@ -53,6 +53,7 @@ __all__ = [
     "McapSource",
     "Recorder",
     "ReadReport",
+    "RecordingError",
     "RecordingWarning",
     "file_descriptor_set",
     "open_recording",
@@ -62,6 +63,12 @@ __all__ = [
 ]
 
 _COMPRESSION = ("zstd", "lz4", "none")
+
+
+class RecordingError(UserError):
+    """Writing a recording failed (disk full, device gone); one sentence naming the file."""
+
+
 _OP_MESSAGE = 0x05
 _MSG_RECORD = struct.Struct("<BQHIQQ")
 
@@ -159,13 +166,18 @@ class Recorder:
     ) -> None:
         if compression not in _COMPRESSION:
             raise UserError(f"compression {compression!r} is not one of {', '.join(_COMPRESSION)}")
+        self._broken = ""
+        self._stop = threading.Event()
         self._own = not hasattr(path, "write")
         if self._own:
             target = Path(path)  # type: ignore[arg-type]
             if not target.parent.is_dir():
                 raise UserError(f"{target}: folder {target.parent} does not exist")
             self.path: Path | None = target
-            self._stream: IO[bytes] = open(target, "wb")  # noqa: SIM115 (closed in close())
+            try:
+                self._stream: IO[bytes] = open(target, "wb")  # noqa: SIM115 (closed in close())
+            except OSError as e:
+                raise UserError(f"{target}: cannot create the recording ({e.strerror or e})") from None
         else:
             self.path = None
             self._stream = path  # type: ignore[assignment]
@@ -194,8 +206,7 @@ class Recorder:
         rb = RecordBuilder()
         Header(profile=profile, library="mlrecon").write(rb)
         self._emit(rb.end())
-        self._stream.flush()
-        self._stop = threading.Event()
+        self._push()
         self._timer: threading.Thread | None = None
         if flush_interval_s is not None and flush_interval_s > 0:
             self._timer = threading.Thread(
@@ -208,8 +219,27 @@ class Recorder:
 
     # -----------------------------------------------------------------------------------------------------
     def _emit(self, data: bytes) -> None:
-        self._stream.write(data)
+        try:
+            self._stream.write(data)
+        except OSError as e:
+            self._fail(e)
         self._pos += len(data)
+
+    def _fail(self, e: OSError) -> None:
+        """Stop recording after a write error: keep the file as it is (recoverable) and say so once."""
+        where = self.path or "the output stream"
+        self._broken = (
+            f"{where}: recording stopped, writing failed ({e.strerror or e}); the file keeps every "
+            "chunk completed before the error and is read by a recovery scan"
+        )
+        self._closed = True
+        self._stop.set()
+        if self._own:
+            try:
+                self._stream.close()
+            except OSError:
+                pass
+        raise RecordingError(self._broken) from None
 
     def _tick(self) -> bool:
         """Close the open chunk if it is older than the flush interval; False once closed."""
@@ -227,11 +257,16 @@ class Recorder:
             return True
 
     def _push(self) -> None:
-        self._stream.flush()
-        if self._fsync and hasattr(self._stream, "fileno"):
-            os.fsync(self._stream.fileno())
+        try:
+            self._stream.flush()
+            if self._fsync and hasattr(self._stream, "fileno"):
+                os.fsync(self._stream.fileno())
+        except OSError as e:
+            self._fail(e)
 
     def _check_open(self) -> None:
+        if self._broken:
+            raise RecordingError(self._broken)
         if self._closed:
             raise ValueError("this Recorder is closed")
 
@@ -464,11 +499,17 @@ class Recorder:
 
 
 def _flush_loop(ref: weakref.ref[Recorder], stop: threading.Event, interval: float) -> None:
-    """Body of the flush timer; holds the Recorder only weakly so a dropped Recorder can be collected."""
+    """Body of the flush timer; holds the Recorder only weakly so a dropped Recorder can be collected.
+
+    A write error here stops the timer; the Recorder keeps the message and raises it on the next call.
+    """
     tick = max(0.01, interval / 4)
     while not stop.wait(tick):
         rec = ref()
-        if rec is None or not rec._tick():
+        try:
+            if rec is None or not rec._tick():
+                return
+        except RecordingError:
             return
         del rec
 
