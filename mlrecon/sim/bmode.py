@@ -57,8 +57,8 @@ class UltrasoundConfig:
     columns: int = 256
     rows: int = 270
     frequency_hz: float = 7.5e6
-    axial_psf_m: float = 0.00018
-    lateral_psf_m: float = 0.00035
+    axial_psf_m: float = 0.0002
+    lateral_psf_m: float = 0.00045
     dynamic_range_db: float = 55.0
     gain_db: float = 0.0
     tgc_fraction: float = 0.95
@@ -146,11 +146,11 @@ def synthesize(
     tgc_db = config.tgc_fraction * 2.0 * ATTENUATION[TISSUE] * f_mhz * depth_cm
     gain = 10.0 ** ((tgc_db[:, None] - att_db + config.gain_db) / 20.0)
     env = env * gain.astype(np.float32)
-    # Electronic noise floor, then log compression: tissue RMS at half the window (grey 128).
+    # Electronic noise floor, then log compression: tissue RMS at 45 % of the window (grey 115).
     floor = np.float32(10 ** (-config.dynamic_range_db / 20.0) * 0.5)
     env = np.sqrt(env * env + floor * floor * rng.random((H, W), dtype=np.float32))
     db = 20.0 * np.log10(np.maximum(env, 1e-12))
-    img = (db / config.dynamic_range_db + 0.5) * 255.0
+    img = (db / config.dynamic_range_db + 0.45) * 255.0
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 

@@ -178,10 +178,10 @@ class Trajectory:
         td = self._td
         # Fan (about the array axis) and rock (about the elevation axis) tilt, plus yaw wander: slow.
         self._fan = np.deg2rad(rng.uniform(-6, 6)) + _smooth_noise(td, rng, np.deg2rad(4.0), 0.03, 0.25)
-        self._rock = _smooth_noise(td, rng, np.deg2rad(3.0), 0.03, 0.3)
+        self._rock = _smooth_noise(td, rng, np.deg2rad(2.0), 0.03, 0.3)
         self._yaw = _smooth_noise(td, rng, np.deg2rad(4.0), 0.02, 0.2)
-        # Press-in (tissue compression) of the face below the nominal surface: 0.5-2 mm, slow.
-        self._press = 0.001 + _smooth_noise(td, rng, 0.0004, 0.05, 0.4)
+        # Press-in (tissue compression) of the face below the nominal surface: 1-2.5 mm, slow.
+        self._press = 0.0015 + _smooth_noise(td, rng, 0.0004, 0.05, 0.4)
         self._tremor = np.stack([_smooth_noise(td, rng, tremor_m, 8.0, 12.0, 3) for _ in range(3)], axis=1)
         self._excursion = np.zeros((n, 3))
         for ev in self.faults:
