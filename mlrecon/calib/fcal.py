@@ -163,8 +163,13 @@ def calibrate_spatial(
     validation: PlusSequence,
     refine: bool = True,
     progress: Callable[[str, int, int], None] | None = None,
+    params: SegmentationParams | None = None,
+    t_reference_phantom: np.ndarray | None = None,
 ) -> dict[str, object]:
     """N-wire spatial calibration.
+
+    ``params`` replaces the configuration's segmentation parameters and ``t_reference_phantom`` (mm) its
+    PhantomToReference registration (e.g. identity for the simulator, whose reference is the phantom).
 
     Returns
     -------
@@ -176,13 +181,18 @@ def calibrate_spatial(
     """
     phantom = cfg.require_phantom()
     geometry = NWireGeometry.from_phantom(phantom, cfg.name)
-    params = SegmentationParams.from_config(cfg.segmentation, cfg.name)
+    if params is None:
+        params = SegmentationParams.from_config(cfg.segmentation, cfg.name)
     names = CalibrationFrames.from_config(cfg)
-    t_ref_ph = cfg.transform(names.phantom, names.reference)
+    if t_reference_phantom is None:
+        t_ref_ph = cfg.transform(names.phantom, names.reference)
+    else:
+        t_ref_ph = np.asarray(t_reference_phantom, float)
+    seg_params = params
 
     def seg(seq: PlusSequence, label: str) -> SegmentedFrames:
         cb = (lambda i, n: progress(label, i, n)) if progress is not None else None
-        return segment_sequence(seq, geometry, params, t_ref_ph, names.probe, names.reference, cb)
+        return segment_sequence(seq, geometry, seg_params, t_ref_ph, names.probe, names.reference, cb)
 
     cal = seg(calibration, "calibration")
     val = seg(validation, "validation")
@@ -193,6 +203,9 @@ def calibrate_spatial(
         )
     if val.segmented == 0:
         raise UserError(f"{validation.name}: the phantom was found in none of its {val.total} frames")
+    flip_p, flip_w, label_scores = sp.choose_labeling(geometry, cal.dots_px, cal.t_probe_phantom)
+    cal.dots_px = sp.relabel(cal.dots_px, flip_p, flip_w)
+    val.dots_px = sp.relabel(val.dots_px, flip_p, flip_w)
     t_ref, t_lsq, outliers = sp.fit_and_refine(geometry, cal.dots_px, cal.t_probe_phantom)
     t_final = t_ref if refine else t_lsq
 
@@ -222,6 +235,11 @@ def calibrate_spatial(
         "segmented_frame_indices": cal.indices.tolist(),
         "validation_segmented_frame_indices": val.indices.tolist(),
         "outlier_frames": int(outliers.sum()),
+        "labeling": {
+            "patterns": "bottom line first" if flip_p else "top line first",
+            "wires": "left to right" if flip_w else "right to left",
+            "calibration_pre3d_mm": label_scores,
+        },
         "wire_names": geometry.wire_names,
         "frames": {"image": names.image, "probe": names.probe},
     }

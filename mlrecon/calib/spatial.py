@@ -304,3 +304,52 @@ def fit_and_refine(
     p0 = np.concatenate([t_lsq[:3, 0], t_lsq[:3, 1], t_lsq[:3, 3]])
     sol = least_squares(residuals, p0, x_scale="jac", method="lm")
     return matrix(sol.x), t_lsq, np.asarray(outlier_frames, bool)
+
+
+def relabel(dots_px: np.ndarray, flip_patterns: bool, flip_wires: bool) -> np.ndarray:
+    """Reverse the pattern order (top line = last N-wire) and/or the wire order within each line."""
+    d = dots_px
+    if flip_patterns:
+        d = d[:, ::-1]
+    if flip_wires:
+        d = d[:, :, ::-1]
+    return np.ascontiguousarray(d)
+
+
+def choose_labeling(
+    geometry: NWireGeometry, dots_px: np.ndarray, t_probe_phantom: np.ndarray, margin: float = 0.7
+) -> tuple[bool, bool, dict[str, float]]:
+    """Pick how image lines/dots map to the phantom's N-wires from the data.
+
+    PLUS labels the top line as the first N-wire and the dot with the largest ``u`` as wire 1, which holds
+    for its usual probe placement. A probe held the other way round (or a mirrored image) reverses either
+    order; the wrong labelling gives inconsistent middle-wire points. Each of the four labellings is fitted
+    by least squares on the calibration frames; PLUS's is kept unless another one's calibration PRE3D is
+    below ``margin`` times it.
+
+    Returns
+    -------
+    flip_patterns, flip_wires : bool
+    scores : dict
+        Calibration PRE3D mean (mm) per labelling (``inf`` where the fit failed).
+    """
+    scores: dict[str, float] = {}
+    best = (False, False)
+    for fp in (False, True):
+        for fw in (False, True):
+            d = relabel(dots_px, fp, fw)
+            try:
+                mid = middle_points_probe(geometry, d, t_probe_phantom)
+                t, _ = fit_image_to_probe_lsq(d[:, :, 1].reshape(-1, 2), mid.reshape(-1, 3))
+                score = plus_error_statistics(reprojection_errors_3d(t, d[:, :, 1], mid))[0]
+            except (UserError, np.linalg.LinAlgError):
+                score = float("inf")
+            wires = "left-to-right" if fw else "right-to-left"
+            scores[f"{'bottom' if fp else 'top'}-first/{wires}"] = score
+    default = scores["top-first/right-to-left"]
+    order = [(False, True), (True, False), (True, True)]
+    keys = ["top-first/left-to-right", "bottom-first/right-to-left", "bottom-first/left-to-right"]
+    alt = min(range(3), key=lambda i: scores[keys[i]])
+    if scores[keys[alt]] < margin * default:
+        best = order[alt]
+    return best[0], best[1], scores

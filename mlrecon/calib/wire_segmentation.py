@@ -45,6 +45,7 @@ class SegmentationParams:
     max_angle_difference_deg: float = 10.0
     max_line_shift_mm: float = 10.0
     use_original_intensity: bool = False
+    full_frame: bool = False
 
     @classmethod
     def from_config(cls, seg: dict[str, object], name: str = "config") -> SegmentationParams:
@@ -96,6 +97,7 @@ class SegmentationParams:
                 seg.get("UseOriginalImageIntensityForDotIntensityScore", "FALSE")
             ).upper()
             in ("TRUE", "1"),
+            full_frame="ClipRectangleOrigin" not in seg or "ClipRectangleSize" not in seg,
         )
 
     @property
@@ -107,7 +109,10 @@ class SegmentationParams:
         return int(np.floor(self.circle_radius_mm / self.spacing_mm_per_px + 0.5))
 
     def roi(self, width: int, height: int) -> tuple[int, int, int, int]:
-        """Clip rectangle ``(x0, y0, x1, y1)`` (x1, y1 exclusive), kept a bar length inside the frame."""
+        """Clip rectangle ``(x0, y0, x1, y1)`` (x1, y1 exclusive), kept a bar length inside the frame as PLUS
+        does; the whole frame when ``full_frame`` (no clip rectangle configured)."""
+        if self.full_frame:
+            return (0, 0, width, height)
         b = self.bar_px
         x0, y0 = self.clip_origin
         x1, y1 = x0 + self.clip_size[0], y0 + self.clip_size[1]
@@ -214,14 +219,19 @@ def morphological_filter(image: np.ndarray, params: SegmentationParams) -> np.nd
     roi = params.roi(w, h)
     if roi[2] <= roi[0] or roi[3] <= roi[1]:
         return np.zeros_like(img)
-    # Only the clip rectangle plus one bar length around it matters: process that crop.
+    # Only the clip rectangle plus one bar length around it matters: process that crop (of the frame padded
+    # with zeros, which only a full-frame rectangle reaches).
     b = params.bar_px
-    x0, y0, x1, y1 = roi
+    pad = b + 1
+    padded = np.pad(img, pad) if params.full_frame else img
+    off = pad if params.full_frame else 0
+    x0, y0, x1, y1 = (v + off for v in roi)
+    ph, pw = padded.shape
     cy0, cx0 = max(0, y0 - b - 1), max(0, x0 - b - 1)
-    cy1, cx1 = min(h, y1 + b + 1), min(w, x1 + b + 1)
+    cy1, cx1 = min(ph, y1 + b + 1), min(pw, x1 + b + 1)
     crop_roi = (x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0)
     mask = _roi_mask((cy1 - cy0, cx1 - cx0), crop_roi)
-    work = img[cy0:cy1, cx0:cx1].copy()
+    work = padded[cy0:cy1, cx0:cx1].copy()
     zero = np.zeros((), np.uint8)
     for angle in (0, 45, 90, 135):
         eroded = np.where(mask, line_filter(work, b, angle, "min"), zero)
@@ -229,9 +239,9 @@ def morphological_filter(image: np.ndarray, params: SegmentationParams) -> np.nd
         work = np.where(work > dilated, work - dilated, zero)
     eroded = np.where(mask, disk_filter(work, params.circle_px, "min"), zero)
     opened = np.where(mask, disk_filter(eroded, params.circle_px, "max"), zero)
-    out = np.zeros_like(img)
+    out = np.zeros_like(padded)
     out[cy0:cy1, cx0:cx1] = opened
-    return out
+    return out[off : off + h, off : off + w]
 
 
 def threshold(work: np.ndarray, percent: float) -> np.ndarray:

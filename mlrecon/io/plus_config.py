@@ -217,7 +217,7 @@ def parse_config(text: bytes | str, name: str = "<config>", path: Path | None = 
     seg = {k: _value(v) for k, v in seg_el.attrib.items()} if seg_el is not None else {}
 
     phantom = None
-    pd = root.find(".//PhantomDefinition")
+    pd = root if root.tag == "PhantomDefinition" else root.find(".//PhantomDefinition")
     if pd is not None:
         phantom = _parse_phantom(pd, name)
     return PlusConfig(coords, tattrs, vr_attrs, vr_children, seg, phantom, root, path)
