@@ -1,10 +1,12 @@
 """Runtime overhead: an 8-stage passthrough chain and 640x480 RGB-D frame replay, each against a plain loop.
 
 (a) ``chain``: N small Scalar messages replayed from an MCAP file through 8 ``util.passthrough`` stages (no
-recording) vs a plain loop that reads and decodes the same file: per-message-per-stage overhead in us.
+recording) vs a plain loop that reads the same file: per-message-per-stage overhead in us (passthrough is
+opaque, so neither side decodes: the difference is the scheduling itself).
 (b) ``frames``: 640x480 rgb8 + 32FC1 depth frame pairs replayed -> passthrough -> recorded, vs a plain loop
 that reads, decodes and writes the same file (and vs the raw-copy floor: read bytes, write bytes): frame
-pairs per second and their ratio. (c) ``stream`` (option ``stream_gb``, 0 = skip): replay of a multi-GB
+pairs per second and their ratio, in wall time and in CPU time of this process (steadier on a shared
+machine). (c) ``stream`` (option ``stream_gb``, 0 = skip): replay of a multi-GB
 recording through one passthrough, resident memory sampled. Options: ``n`` (chain messages), ``frames``,
 ``compression`` (zstd | lz4 | none for the recordings), ``stream_gb``.
 """
@@ -48,23 +50,23 @@ def _chain(folder: Path, n: int, compression: str) -> dict[str, Any]:
         stages += f"  - {{name: p{k}, uses: util.passthrough, {wiring}}}\n"
     g = _graph(folder, stages.replace("/c0", "/x"), src)
 
-    def plain() -> float:
-        t0 = time.perf_counter()
+    def plain() -> tuple[float, float]:
+        t0, c0 = time.perf_counter(), time.process_time()
         count = 0
-        for _topic, schema, _t, data in read_raw(src, ["/x"]):
-            messages.decode(schema, data)
+        for _topic, _schema, _t, _data in read_raw(src, ["/x"]):
             count += 1
         assert count == n
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
-    def ours() -> float:
-        t0 = time.perf_counter()
+    def ours() -> tuple[float, float]:
+        t0, c0 = time.perf_counter(), time.process_time()
         res = Scheduler(g, input_path=src).run()
         assert res.stats[-1]["messages_out"] == n, res.stats
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
     rounds = [(plain(), ours()) for _ in range(3)]
-    base, mine = min(r[0] for r in rounds), min(r[1] for r in rounds)
+    base, mine = min(r[0][0] for r in rounds), min(r[1][0] for r in rounds)
+    base_cpu, mine_cpu = min(r[0][1] for r in rounds), min(r[1][1] for r in rounds)
     overhead_us = (mine - base) / (n * 8) * 1e6
     return {
         "messages": n,
@@ -73,6 +75,9 @@ def _chain(folder: Path, n: int, compression: str) -> dict[str, Any]:
         "runtime_s": mine,
         "ratio_runtime_vs_plain": mine / base,
         "overhead_us_per_message_per_stage": overhead_us,
+        "cpu_plain_s": base_cpu,
+        "cpu_runtime_s": mine_cpu,
+        "cpu_overhead_us_per_message_per_stage": (mine_cpu - base_cpu) / (n * 8) * 1e6,
         "goal_us": GOAL_US,
         "meets_goal": overhead_us < GOAL_US,
     }
@@ -103,30 +108,31 @@ def _frames(folder: Path, n: int, compression: str) -> dict[str, Any]:
     g = _graph(folder, text, src)
     out = folder / "frames.out.mcap"
 
-    def plain_decode_encode() -> float:
-        t0 = time.perf_counter()
+    def plain_decode_encode() -> tuple[float, float]:
+        t0, c0 = time.perf_counter(), time.process_time()
         with Recorder(out, compression=compression) as rec:
             for topic, schema, t, data in read_raw(src):
                 rec.write("/out/" + topic.rsplit("/", 1)[1], t, messages.decode(schema, data))
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
-    def plain_copy() -> float:
-        t0 = time.perf_counter()
+    def plain_copy() -> tuple[float, float]:
+        t0, c0 = time.perf_counter(), time.process_time()
         with Recorder(out, compression=compression) as rec:
             for topic, schema, t, data in read_raw(src):
                 rec.write_encoded("/out/" + topic.rsplit("/", 1)[1], t, schema, data)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
-    def ours() -> float:
-        t0 = time.perf_counter()
+    def ours() -> tuple[float, float]:
+        t0, c0 = time.perf_counter(), time.process_time()
         with Recorder(out, compression=compression) as rec:
             res = Scheduler(g, input_path=src, recorder=rec).run()
         assert res.stats[0]["messages_out"] == n and res.error is None
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
     # interleaved rounds, best of each: the machine is shared, and the load drifts between runs
     rounds = [(plain_decode_encode(), plain_copy(), ours()) for _ in range(3)]
-    t_plain, t_copy, t_ours = (min(r[i] for r in rounds) for i in range(3))
+    t_plain, t_copy, t_ours = (min(r[i][0] for r in rounds) for i in range(3))
+    c_plain, c_copy, c_ours = (min(r[i][1] for r in rounds) for i in range(3))
     fps = n / t_ours
     return {
         "frame_pairs": n,
@@ -138,6 +144,9 @@ def _frames(folder: Path, n: int, compression: str) -> dict[str, Any]:
         "plain_copy_pairs_per_s": n / t_copy,
         "ratio_runtime_vs_plain_decode_encode": fps / (n / t_plain),
         "ratio_runtime_vs_plain_copy": fps / (n / t_copy),
+        "cpu_runtime_pairs_per_s": n / c_ours,
+        "cpu_plain_decode_encode_pairs_per_s": n / c_plain,
+        "cpu_plain_copy_pairs_per_s": n / c_copy,
         "goal_pairs_per_s": GOAL_FPS,
         "meets_goal": fps >= GOAL_FPS,
     }

@@ -312,3 +312,27 @@ def test_stop_request_ends_replay_cleanly(tmp_path: Path) -> None:
     sched.stop()
     res = sched.run()
     assert res.stopped == "interrupted" and res.messages == len(g.nodes)  # only the stats were written
+
+
+def test_opaque_stages_skip_decoding(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from mlrecon.runtime import messages
+
+    rec = make_recording(tmp_path / "in.mcap", n=6)
+    calls: list[str] = []
+    real = messages.decode
+
+    def counting(schema: str, data: bytes) -> Any:
+        calls.append(schema)
+        return real(schema, data)
+
+    monkeypatch.setattr(messages, "decode", counting)
+    chain = "stages:\n  - {name: p, uses: util.passthrough, inputs: {in: /x}, outputs: {out: /y}}\n"
+    run(graph(tmp_path, chain, rec), rec, tmp_path / "o.mcap")
+    assert calls == []  # nobody looks inside: bytes go straight through
+    monkeypatch.setattr(messages, "decode", real)
+    assert digests(tmp_path / "o.mcap")["/y"] == digests(rec)["/x"]
+    monkeypatch.setattr(messages, "decode", counting)
+    Log.seen = []
+    text = chain + "  - {name: log, uses: t.log, inputs: {a: /y}, outputs: {out: /z}}\n"
+    run(graph(tmp_path, text, rec), rec)
+    assert len(calls) == 6 and [v for *_, v in Log.seen] == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]

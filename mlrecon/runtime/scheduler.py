@@ -34,7 +34,7 @@ import numpy as np
 from mlrecon.runtime import messages
 from mlrecon.runtime.graph import STATS_CHANNEL
 from mlrecon.runtime.messages import StageStats
-from mlrecon.runtime.stage import ANY, InputPort, Out, Stage, StageConfigError, StageContext
+from mlrecon.runtime.stage import ANY, Encoded, InputPort, Out, Stage, StageConfigError, StageContext
 from mlrecon.runtime.validate import Graph, Node
 
 _RING = 1 << 14
@@ -344,6 +344,10 @@ class Scheduler:
         self._record = None if graph.record is None else set(graph.record)
         self.runners: list[Runner] = []
         self._subs = graph.subscribers()
+        # channels some non-opaque stage reads: only their recorded bytes need decoding
+        self._decode_for = {
+            ch: any(not graph.nodes[i].cls.opaque for i, _ in targets) for ch, targets in self._subs.items()
+        }
         self._last_t: int | None = None
         self._first_t: int | None = None
         self._count = 0
@@ -401,9 +405,28 @@ class Scheduler:
             else:
                 rec.write(channel, t, payload)
         if self.sink is not None:
-            if payload is None and raw is not None:
+            if (payload is None or type(payload) is Encoded) and raw is not None:
                 payload = messages.decode(raw[0], raw[1])
             self.sink.log(channel, t, payload)
+
+    def _prepare(
+        self, channel: str, t: int, payload: Any, raw: tuple[str, bytes] | None, deliver: bool
+    ) -> tuple[Any, tuple[str, bytes] | None, bool]:
+        """Decode a recorded (or still encoded) message if a non-opaque stage will read it.
+
+        Returns (payload, raw, ok); ok is False when the bytes do not decode (warned, message skipped).
+        """
+        if type(payload) is Encoded and raw is None:
+            raw = (payload.schema, payload.data)
+        if raw is None or not deliver or (payload is not None and type(payload) is not Encoded):
+            return payload, raw, True
+        if self._decode_for.get(channel, False):
+            try:
+                return messages.decode(raw[0], raw[1]), raw, True
+            except messages.DecodeError as e:
+                self.warn(f"skipped a message on {channel} at log time {t} ns: {e}")
+                return None, raw, False
+        return (Encoded(raw[0], raw[1]) if payload is None else payload), raw, True
 
     def _write_stats(self) -> None:
         t = self._last_t if self._last_t is not None else 0
@@ -457,7 +480,7 @@ class Scheduler:
         seq = 0
         subs = self._subs
         runners = self.runners
-        decode = messages.decode
+        prepare = self._prepare
         # producers: -1 = the recording, i >= 0 = source stage i; each keeps one pending message in the heap
         producers: dict[int, Iterator[Any]] = {}
         rec_it = self._recording()
@@ -518,11 +541,9 @@ class Scheduler:
             if pid != -2:
                 refill(pid)
             targets = subs.get(channel)
-            if targets and payload is None and raw is not None:
-                try:
-                    payload = decode(raw[0], raw[1])
-                except messages.DecodeError as e:
-                    self.warn(f"skipped a message on {channel} at log time {t} ns: {e}")
+            if raw is not None or type(payload) is Encoded:
+                payload, raw, ok = prepare(channel, t, payload, raw, bool(targets))
+                if not ok:
                     continue
             self._emit(channel, t, payload, raw)
             if not targets:
@@ -617,11 +638,9 @@ class _LiveEngine:
     async def publish(self, channel: str, t: int, payload: Any, raw: tuple[str, bytes] | None) -> None:
         s = self.s
         targets = s._subs.get(channel)
-        if targets and payload is None and raw is not None:
-            try:
-                payload = messages.decode(raw[0], raw[1])
-            except messages.DecodeError as e:
-                s.warn(f"skipped a message on {channel} at log time {t} ns: {e}")
+        if raw is not None or type(payload) is Encoded:
+            payload, raw, ok = s._prepare(channel, t, payload, raw, bool(targets))
+            if not ok:
                 return
         s._emit(channel, t, payload, raw)
         if not targets:

@@ -124,6 +124,18 @@ class Param:
         return None
 
 
+@dataclasses.dataclass(frozen=True)
+class Encoded:
+    """A message still in its recorded encoding (schema name and protobuf bytes).
+
+    Only stages that declare ``opaque = True`` ever receive one: the runtime skips decoding a recorded
+    message when every stage reading its channel is opaque (it forwards or stores payloads unchanged).
+    """
+
+    schema: str
+    data: bytes
+
+
 class Out(NamedTuple):
     """One emitted message: output port name, log time (ns, the sensor time of the data) and payload."""
 
@@ -217,6 +229,9 @@ class Stage:
     inputs: ClassVar[dict[str, InputPort]] = {}
     outputs: ClassVar[dict[str, OutputPort]] = {}
     params: ClassVar[dict[str, Param]] = {}
+    opaque: ClassVar[bool] = False
+    """True for stages that never look inside payloads (pass-through, recording sinks): they may receive
+    :class:`Encoded` messages, which saves decoding what nobody reads."""
     variadic_inputs: ClassVar[InputPort | None] = None
     """If set, the graph may wire input ports of any name not in ``inputs``; each gets this spec."""
 

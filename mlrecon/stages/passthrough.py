@@ -13,6 +13,7 @@ import numpy as np
 from mlrecon.runtime.messages import Image, Scalar
 from mlrecon.runtime.stage import (
     ANY,
+    Encoded,
     InputPort,
     Out,
     OutputPort,
@@ -27,6 +28,7 @@ from mlrecon.runtime.stage import (
 class Passthrough(Stage):
     """Emit every message it receives unchanged, at the same log time (for wiring, renaming and benches)."""
 
+    opaque = True
     inputs = {"in": InputPort(ANY, "any message")}
     outputs = {"out": OutputPort(ANY, "the same message (same type as the input)")}
 
@@ -39,6 +41,7 @@ class Slow(Stage):
     """Pass messages through after sleeping ``delay_s`` of wall time each: a deliberately slow stage for
     load and drop-policy tests. It is the one stage that touches the clock on purpose."""
 
+    opaque = True
     inputs = {"in": InputPort(ANY, "any message", policy="drop-oldest", queue=4)}
     outputs = {"out": OutputPort(ANY, "the same message")}
     params = {"delay_s": Param(float, 0.1, "wall-clock time spent per message, seconds", min=0.0, max=60.0)}
@@ -125,6 +128,7 @@ class McapSink(Stage):
     allowed folder (by default ``out/`` and ``recordings/`` beside the graph file or the working
     directory)."""
 
+    opaque = True
     variadic_inputs = InputPort(ANY, "any message; recorded on its input channel's name")
     params = {
         "path": Param(str, doc="output .mcap file (relative to the graph file's folder)", path=True),
@@ -142,7 +146,11 @@ class McapSink(Stage):
         self._rec = Recorder(target, compression=self.config["compression"])
 
     def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
-        self._rec.write(self.context.inputs.get(port, f"/{port}"), log_time_ns, payload)
+        topic = self.context.inputs.get(port, f"/{port}")
+        if isinstance(payload, Encoded):  # recorded bytes nobody decoded: store them as they are
+            self._rec.write_encoded(topic, log_time_ns, payload.schema, payload.data)
+        else:
+            self._rec.write(topic, log_time_ns, payload)
         return ()
 
     def finish(self) -> Iterable[Out]:
