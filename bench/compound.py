@@ -4,7 +4,7 @@ Frames sweep linearly (0.25 mm steps, a slow tilt) with 0.08 mm pixels, as a lin
 compound the same frames in the same run; ``ratio`` = OpenCL frames/s over numpy frames/s. The numpy
 reference is the vectorised bincount path of :mod:`mlrecon.compound.accumulate` (no Python loop over pixels).
 Hole filling is timed on a cube with every third slice known (two thirds holes), for the paper's
-gradient-aware fill and for PLUS's STICK.
+gradient-aware fill and for PLUS's STICK: OpenCL on the full cube, numpy on a cube of half the side.
 
 Options: ``frames=N`` (default 200, quick 40), ``fill_size=N`` cube side (default 300, quick 96).
 """
@@ -85,13 +85,21 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     except Exception as e:  # noqa: BLE001 - report a missing device, do not crash the bench
         out["opencl_error"] = f"{type(e).__name__}: {e}"
     out["volume_dims"] = list(v_np.shape[::-1])
-    vol, acc = _holes_cube(side)
-    for name, el in (
+    elements = (
         ("gradient_aware", HoleFillingElement(type="GRADIENT_AWARE", size=3)),
         ("stick", HoleFillingElement(type="STICK", stick_length_limit=5, number_of_sticks=1)),
-    ):
-        t0 = time.perf_counter()
-        filled = fill_holes(vol, acc, [el])
-        out[f"holefill_{name}_{side}cube_s"] = round(time.perf_counter() - t0, 3)
-        out[f"holefill_{name}_filled_fraction"] = round(float(np.mean((filled > 0) | (acc > 0))), 4)
+    )
+    # OpenCL on the full cube; the numpy reference on a cube of half the side (8x fewer voxels).
+    for backend, n_side in (("opencl", side), ("numpy", side // 2)):
+        if backend == "opencl" and "opencl_error" in out:
+            continue
+        vol, acc = _holes_cube(n_side)
+        for name, el in elements:
+            fill_holes(vol[:8], acc[:8], [el], backend=backend)  # warm-up / kernel build
+            t0 = time.perf_counter()
+            filled = fill_holes(vol, acc, [el], backend=backend)
+            out[f"holefill_{name}_{backend}_{n_side}cube_s"] = round(time.perf_counter() - t0, 3)
+            out[f"holefill_{name}_{backend}_filled_fraction"] = round(
+                float(np.mean((filled > 0) | (acc > 0))), 4
+            )
     return out

@@ -12,12 +12,11 @@ PLUS semantics (``vtkPlusFillHolesInVolume``), kept here:
 * Windowed methods count known voxels inside the volume only but divide by the full ``size^3`` for the
   ``MinimumKnownVoxelsRatio`` test (strictly greater).
 
-GRADIENT_AWARE (Wen et al. 2013 in spirit): holes are filled in fast-marching order of their distance to known
-data, one distance layer at a time; a hole takes the weighted mean of its known or already-filled
-26-neighbours
-with weights ``1 / |d|^2 * exp(-k (g . d)^2)``, where ``g`` is the normalised local intensity gradient (from a
-normalised convolution of the known data) scaled by the edge strength, so neighbours across an edge count
-little and edges are not smeared. Holes farther than ``size`` voxels from data stay 0.
+GRADIENT_AWARE (Wen et al. 2013 in spirit): holes are filled in fast-marching order of their (Chebyshev)
+distance to known data, one layer at a time; a hole takes the weighted mean of its known or already filled
+26-neighbours with weights ``exp(-k s (g . d)^2 / |d|^2) / |d|^2``, where ``g`` is the unit gradient of the
+local mean of the known data and ``s`` the edge strength, so neighbours across an edge count little and
+edges are not smeared. Holes farther than ``size`` layers from data stay 0.
 """
 
 from __future__ import annotations
@@ -55,7 +54,7 @@ def _cast(x: np.ndarray, dtype: np.dtype) -> np.ndarray:
 
 
 def fill_holes(
-    volume: np.ndarray, accumulation: np.ndarray, elements: list[HoleFillingElement]
+    volume: np.ndarray, accumulation: np.ndarray, elements: list[HoleFillingElement], backend: str = "numpy"
 ) -> np.ndarray:
     """Fill the unknown voxels of ``volume`` with ``elements`` tried in order.
 
@@ -66,6 +65,8 @@ def fill_holes(
     accumulation : ndarray
         (Z, Y, X) accumulation buffer / coverage; zero marks a hole.
     elements : list of HoleFillingElement
+    backend : {"numpy", "opencl"}
+        OpenCL runs STICK and GRADIENT_AWARE on the device (same results: exact / float rounding).
 
     Returns
     -------
@@ -78,6 +79,21 @@ def fill_holes(
     for el in elements:
         if not np.any(todo):
             break
+        full: np.ndarray | None = None
+        if backend == "opencl" and el.type in ("STICK", "GRADIENT_AWARE"):
+            from mlrecon.compound import holefill_opencl as hc
+
+            if el.type == "STICK":
+                full, newly = hc.stick_fill_opencl(volume, known, el.stick_length_limit, el.number_of_sticks)
+            else:
+                full, newly = hc.gradient_aware_fill_opencl(volume, known, max_distance=el.size)
+        elif el.type == "GRADIENT_AWARE":
+            full, newly = gradient_aware_fill(volume, known, max_distance=el.size)
+        if full is not None:
+            sel = newly & todo
+            out[sel] = full[sel]
+            todo &= ~sel
+            continue
         holes = np.nonzero(todo)
         if el.type == "STICK":
             vals, ok = stick_fill(volume, known, holes, el.stick_length_limit, el.number_of_sticks)
@@ -85,10 +101,6 @@ def fill_holes(
             vals, ok = kernel_fill(volume, known, accumulation, holes, el)
         elif el.type == "NEAREST_NEIGHBOR":
             vals, ok = nearest_fill(volume, known, holes, el.size, el.min_ratio)
-        elif el.type == "GRADIENT_AWARE":
-            filled, newly = gradient_aware_fill(volume, known, max_distance=el.size)
-            sel = newly[holes]
-            vals, ok = filled[holes], sel
         else:
             raise ValueError(f"unknown hole filling element type {el.type!r}")
         hz, hy, hx = (h[ok] for h in holes)
@@ -165,8 +177,9 @@ def stick_fill(
         if not np.any(active):
             break
         tie = (remaining == best[None, :]) & active[None, :]
-        sum_wv += np.where(tie, vals * remaining, 0.0).sum(axis=0)
-        sum_w += np.where(tie, remaining, 0.0).sum(axis=0)
+        for st in range(len(STICKS)):  # stick by stick, the kernel's summation order
+            sum_wv += np.where(tie[st], vals[st] * remaining[st], 0.0)
+            sum_w += np.where(tie[st], remaining[st], 0.0)
         used += tie.sum(axis=0)
         remaining[tie] = 0.0
     ok = sum_w > 0
@@ -246,72 +259,85 @@ _NEIGHBOURS = np.array(
 )
 
 
+def box_mean(values: np.ndarray, known: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean of the known values in each voxel's 3x3x3 box, and where any exists ((Z, Y, X) each)."""
+    box = np.ones((3, 3, 3))
+    s = ndimage.correlate(np.where(known, values, 0).astype(np.float64), box, mode="constant", cval=0.0)
+    c = np.rint(ndimage.correlate(known.astype(np.float64), box, mode="constant", cval=0.0))
+    return np.where(c > 0, s / np.maximum(c, 1), 0.0), c > 0
+
+
+def unit_gradient(mean: np.ndarray, has: np.ndarray, edge_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """(3, Z, Y, X) unit gradient (x, y, z components) of ``mean`` by central differences where both sides
+    exist, and (Z, Y, X) edge strength ``min(|g| / edge_scale, 1)``."""
+    g = np.zeros((3, *mean.shape))
+    for a, axis in enumerate((2, 1, 0)):  # x, y, z
+        fwd = np.roll(mean, -1, axis=axis)
+        bwd = np.roll(mean, 1, axis=axis)
+        ok = np.roll(has, -1, axis=axis) & np.roll(has, 1, axis=axis)
+        edge = [slice(None)] * 3
+        edge[axis] = slice(0, 1)
+        ok[tuple(edge)] = False
+        edge[axis] = slice(-1, None)
+        ok[tuple(edge)] = False
+        g[a] = np.where(ok, 0.5 * (fwd - bwd), 0.0)
+    norm = np.sqrt((g**2).sum(axis=0))
+    unit = np.where(norm > 0, g / np.where(norm > 0, norm, 1.0), 0.0)
+    return unit, np.minimum(norm / edge_scale, 1.0)
+
+
 def gradient_aware_fill(
     volume: np.ndarray,
     known: np.ndarray,
     *,
-    max_distance: float = 9.0,
-    edge_sigma: float = 1.0,
-    anisotropy: float = 4.0,
+    max_distance: int = 9,
+    edge_scale: float = 16.0,
+    anisotropy: float = 16.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Gradient-aware fast-marching fill (see module docstring).
+    """Gradient-aware fast-marching fill (numpy reference of the ``gradient_layer`` OpenCL kernel).
 
-    Parameters
-    ----------
-    volume, known : ndarray
-        (Z, Y, X) values and known mask.
-    max_distance : float
-        Holes farther than this from known data (voxels) are left alone.
-    edge_sigma : float
-        Gaussian scale (voxels) of the normalised convolution used to estimate the gradient.
-    anisotropy : float
-        Strength ``k`` of the across-edge penalty at full edge strength.
+    Layer by layer (up to ``max_distance`` layers, i.e. Chebyshev distance to data), every hole with a known
+    or already filled 26-neighbour takes the weighted mean of those neighbours with weights
+    ``exp(-anisotropy * s * (g . d)^2 / |d|^2) / |d|^2``: ``g`` the unit gradient of the 3x3x3 mean of the
+    known
+    data (central differences), ``s = min(|gradient| / edge_scale, 1)`` its edge strength (grey levels per
+    voxel), ``d`` the neighbour offset. Across an edge (``d`` along ``g``) the weight drops, so edges are
+    continued, not smeared.
 
     Returns
     -------
     (filled, newly)
-        (Z, Y, X) volume with filled holes and the (Z, Y, X) bool mask of voxels filled here.
+        (Z, Y, X) volume (input dtype, rounded half up) and the (Z, Y, X) bool mask of voxels filled here.
     """
     vol = volume.astype(np.float64)
-    kf = known.astype(np.float64)
-    num = ndimage.gaussian_filter(vol * kf, edge_sigma, mode="constant")
-    den = ndimage.gaussian_filter(kf, edge_sigma, mode="constant")
-    smooth = np.where(den > 1e-6, num / np.maximum(den, 1e-6), 0.0)
-    grads = np.stack(list(np.gradient(smooth)), axis=0)  # (3, Z, Y, X) along z, y, x
-    gnorm = np.sqrt((grads**2).sum(axis=0))
-    scale = float(np.percentile(gnorm[known], 90)) if np.any(known) else 1.0
-    strength = np.clip(gnorm / max(scale, 1e-9), 0.0, 1.0)
-    dist = ndimage.distance_transform_edt(~known)
-    holes = (~known) & (dist <= max_distance)
-    filled = vol.copy()
+    mean, has = box_mean(vol, known)
+    unit, strength = unit_gradient(mean, has, edge_scale)
     have = known.copy()
-    newly = np.zeros_like(known)
+    filled = np.where(known, vol, 0.0)
     nz, ny, nx = volume.shape
-    layer_of = np.ceil(dist[holes] - 1e-9).astype(np.int64)
-    hz, hy, hx = np.nonzero(holes)
-    for layer in np.unique(layer_of):
-        sel = layer_of == layer
-        z, y, x = hz[sel], hy[sel], hx[sel]
-        g = grads[:, z, y, x]
-        gn = np.maximum(gnorm[z, y, x], 1e-12)
-        ghat = g / gn
-        st = strength[z, y, x]
+    conn = np.ones((3, 3, 3), bool)
+    for _ in range(int(max_distance)):
+        front = ndimage.binary_dilation(have, structure=conn) & ~have
+        if not front.any():
+            break
+        z, y, x = np.nonzero(front)
+        gx, gy, gz, st = unit[0][z, y, x], unit[1][z, y, x], unit[2][z, y, x], strength[z, y, x]
         sum_w = np.zeros(z.size)
         sum_v = np.zeros(z.size)
         for dz, dy, dx in _NEIGHBOURS:
             zz, yy, xx = z + dz, y + dy, x + dx
-            inside = (zz >= 0) & (zz < nz) & (yy >= 0) & (yy < ny) & (xx >= 0) & (xx < nx)
+            ok = (zz >= 0) & (zz < nz) & (yy >= 0) & (yy < ny) & (xx >= 0) & (xx < nx)
             zc, yc, xc = np.clip(zz, 0, nz - 1), np.clip(yy, 0, ny - 1), np.clip(xx, 0, nx - 1)
-            ok = inside & have[zc, yc, xc]
+            ok &= have[zc, yc, xc]
             d2 = float(dz * dz + dy * dy + dx * dx)
-            along = (ghat[0] * dz + ghat[1] * dy + ghat[2] * dx) ** 2 / d2
-            w = np.where(ok, np.exp(-anisotropy * st * along) / d2, 0.0)
+            along = gz * dz + gy * dy + gx * dx
+            w = np.where(ok, np.exp(-anisotropy * st * along * along / d2) / d2, 0.0)
             sum_w += w
             sum_v += w * filled[zc, yc, xc]
         good = sum_w > 0
         filled[z[good], y[good], x[good]] = sum_v[good] / sum_w[good]
         have[z[good], y[good], x[good]] = True
-        newly[z[good], y[good], x[good]] = True
+    newly = have & ~known
     out = np.where(newly, filled, vol)
     if np.issubdtype(volume.dtype, np.integer):
         info = np.iinfo(volume.dtype)
