@@ -233,12 +233,57 @@ class Simulation:
             self.phantom = make_phantom(config.phantom, int(self._rngs["phantom"].integers(2**31)))
             self.faults = make_fault_schedule(config.faults, config.seconds, self._rngs["faults"])
             self.K = astra2_intrinsics(config.width, config.height)
+            self.scene = FreehandScene(
+                self.phantom, self.probe.mesh, self.K, config.width, config.height, self._rngs["scene"]
+            )
             self.trajectory = Trajectory(
-                config.mode, config.seconds, self._rngs["trajectory"], self.phantom.surface, self.faults
+                config.mode,
+                config.seconds,
+                self._rngs["trajectory"],
+                self.phantom.surface,
+                self.faults,
+                out_of_view_offset=self._out_of_view_offset(self._rngs["faults"]),
             )
         elif config.scene == "nwire":
             self.nwire = load_phantom_definition(config.phantom_config)
         self.channels = FREEHAND_CHANNELS if config.scene == "freehand" else TRACKED_CHANNELS
+
+    def _out_of_view_offset(self, rng: np.random.Generator) -> np.ndarray:
+        """A lift-and-shift (in {Ph}) that takes the whole probe out of this camera's view."""
+        scene = self.scene
+        v = self.probe.mesh.vertices
+        corners = np.array(
+            [
+                [x, y, z]
+                for x in v[:, 0].take([v[:, 0].argmin(), v[:, 0].argmax()])
+                for y in v[:, 1].take([v[:, 1].argmin(), v[:, 1].argmax()])
+                for z in v[:, 2].take([v[:, 2].argmin(), v[:, 2].argmax()])
+            ]
+        )
+        top = float(self.phantom.size[2]) if self.phantom is not None else 0.0
+        start = rng.uniform(0, 2 * np.pi)
+        best, best_margin = np.array([0.0, 0.4, 0.25]), -np.inf
+        for mag in (0.4, 0.55, 0.7, 0.9):
+            for k in range(8):
+                a = start + k * np.pi / 4
+                off = np.array([mag * np.cos(a), mag * np.sin(a), 0.25])
+                # The probe upright (z down) at the excursion's height, in the camera frame.
+                R = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+                p_ph = corners @ R.T + np.array([0.0, 0.0, top]) + off
+                p_c = p_ph @ scene.T_C_Ph[:3, :3].T + scene.T_C_Ph[:3, 3]
+                if np.all(p_c[:, 2] <= 0.05):
+                    return off
+                front = p_c[p_c[:, 2] > 0.05]
+                uv = front[:, :2] / front[:, 2:3] * np.array([self.K[0, 0], self.K[1, 1]]) + self.K[:2, 2]
+                # Margin outside the image of the nearest corner, pixels (positive = outside).
+                dx = np.maximum(-uv[:, 0], uv[:, 0] - (self.config.width - 1))
+                dy = np.maximum(-uv[:, 1], uv[:, 1] - (self.config.height - 1))
+                margin = float(np.min(np.maximum(dx, dy)))
+                if margin > 0.1 * self.config.width:
+                    return off
+                if margin > best_margin:
+                    best, best_margin = off, margin
+        return best
 
     # ----------------------------------------------------------------------------------------------
     def metadata(self) -> dict[str, str]:
@@ -318,8 +363,7 @@ class Simulation:
     def _freehand(self, progress: Any) -> Iterator[tuple[str, int, Any]]:
         c = self.config
         assert self.phantom is not None
-        scene = FreehandScene(self.phantom, self.probe.mesh, self.K, c.width, c.height, self._rngs["scene"])
-        self.scene = scene
+        scene = self.scene
         depth_model, color_model = DepthNoiseModel(), ColorNoiseModel()
         sigma_bg = depth_model.sigma(scene.background.depth, scene.theta_bg).astype(np.float32)
         n_cam = max(int(np.floor(c.seconds * c.camera_hz - 1e-9)) + 1, 1)

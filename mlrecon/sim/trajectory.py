@@ -145,6 +145,9 @@ class Trajectory:
         occluder).
     tremor_m : float
         RMS of the 8-12 Hz physiological tremor per axis, metres.
+    out_of_view_offset : (3,) array, optional
+        Displacement (in {Ph}, metres) at the height of an out-of-view excursion; default 0.4 m sideways
+        and 0.25 m up. The simulator picks one that leaves its camera's view.
     """
 
     def __init__(
@@ -155,7 +158,9 @@ class Trajectory:
         surface: Surface | None = None,
         faults: Sequence[FaultEvent] = (),
         tremor_m: float = 0.0001,
+        out_of_view_offset: np.ndarray | None = None,
     ) -> None:
+        self.out_of_view_offset = out_of_view_offset
         if mode not in MODES:
             raise UserError(f"mode {mode!r} is not one of {', '.join(MODES)}")
         if not seconds > 0:
@@ -282,11 +287,15 @@ class Trajectory:
             direction /= np.linalg.norm(direction)
             self._excursion[sel] += (A * 0.5 * (1 - np.cos(2 * np.pi * s)))[:, None] * direction
         elif ev.kind == "out-of-view":
-            # Lift 0.25 m and move 0.4 m sideways (beyond the camera's footprint), stay, come back.
+            # Lift and move sideways (beyond the camera's footprint), stay, come back.
             ramp = np.clip(np.minimum(s, 1 - s) / 0.35, 0, 1)
             prof = 0.5 - 0.5 * np.cos(np.pi * ramp)
             side = 1.0 if rng.uniform() < 0.5 else -1.0
-            direction = np.array([0.0, 0.4 * side, 0.25])
+            direction = (
+                np.array([0.0, 0.4 * side, 0.25])
+                if self.out_of_view_offset is None
+                else np.asarray(self.out_of_view_offset, float)
+            )
             self._excursion[sel] += prof[:, None] * direction
 
     # ----------------------------------------------------------------------------------------------
