@@ -236,6 +236,7 @@ class RerunSink:
                 triangle_indices=np.array([[0, 1, 2], [0, 2, 3]], np.uint32),
                 vertex_texcoords=tex,
                 albedo_texture=np.repeat(grey[:, :, None], 3, axis=2),
+                face_rendering="DoubleSided",  # the plane is seen from both sides as the probe turns
             ),
         )
 
