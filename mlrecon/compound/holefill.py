@@ -299,10 +299,9 @@ def gradient_aware_fill(
     Layer by layer (up to ``max_distance`` layers, i.e. Chebyshev distance to data), every hole with a known
     or already filled 26-neighbour takes the weighted mean of those neighbours with weights
     ``exp(-anisotropy * s * (g . d)^2 / |d|^2) / |d|^2``: ``g`` the unit gradient of the 3x3x3 mean of the
-    known
-    data (central differences), ``s = min(|gradient| / edge_scale, 1)`` its edge strength (grey levels per
-    voxel), ``d`` the neighbour offset. Across an edge (``d`` along ``g``) the weight drops, so edges are
-    continued, not smeared.
+    known data (central differences), ``s = min(|gradient| / edge_scale, 1)`` its edge strength (grey
+    levels per voxel), ``d`` the neighbour offset. Across an edge (``d`` along ``g``) the weight drops, so
+    edges are continued, not smeared.
 
     Returns
     -------
