@@ -82,7 +82,7 @@ T_REF_PHANTOM = np.array(
 def frame_poses(n: int, rng: np.random.Generator) -> np.ndarray:
     """``(n, 4, 4)`` T_Phantom_Image (pixels -> mm): planes near y = 10..30 mm, tilted up to ~8 degrees."""
     out = np.zeros((n, 4, 4))
-    base = np.column_stack([[-1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # u -> -x, v -> -z, normal +y
+    base = np.column_stack([[-1.0, 0, 0], [0, 0, -1.0], [0, -1.0, 0]])  # u -> -x, v -> -z, normal -y (proper)
     for i in range(n):
         rot = Rotation.from_euler("xyz", rng.uniform(-8, 8, 3), degrees=True).as_matrix() @ base
         centre = np.array([45.0, rng.uniform(12, 28), 10.0]) + rng.uniform(-2, 2, 3) * [1, 0, 1]
@@ -187,3 +187,11 @@ def test_intersections_lie_on_wires() -> None:
     # Middle-wire points from the alpha ratio are the diagonal's exact intersections.
     mid = g.middle_points_phantom(dots)
     np.testing.assert_allclose(mid, pts[:, 1::3, :3], atol=1e-9)
+
+
+def test_synthetic_probe_poses_are_rotations() -> None:
+    from mlrecon.calib.fcal import relative_transform
+
+    seq, _, _, _ = synthetic_sequence(3, 0)
+    t, ok = relative_transform(seq, "Probe", "Reference")
+    assert ok.all() and np.allclose(np.linalg.det(t[:, :3, :3]), 1.0)

@@ -21,6 +21,7 @@ from mlrecon.calib import spatial as sp
 from mlrecon.calib.calibration_file import load_calibration, mm_to_m
 from mlrecon.calib.nwire import NWireGeometry
 from mlrecon.calib.pattern_match import match_pattern
+from mlrecon.calib.recording_input import poses_at
 from mlrecon.calib.temporal import estimate_lag, line_position_signal, principal_motion_signal
 from mlrecon.calib.wire_segmentation import SegmentationParams, find_dots
 from mlrecon.errors import UserError
@@ -86,7 +87,7 @@ class StaticCalibration(Stage):
 
 
 class _PoseBuffer:
-    """Poses by log time; :meth:`at` returns the pose logged at or last before a time."""
+    """Poses kept sorted by log time."""
 
     def __init__(self) -> None:
         self.times: list[int] = []
@@ -96,12 +97,6 @@ class _PoseBuffer:
         k = bisect.bisect_right(self.times, t)
         self.times.insert(k, t)
         self.poses.insert(k, pose)
-
-    def at(self, t: int, tolerance_ns: int) -> Pose | None:
-        k = bisect.bisect_right(self.times, t)
-        if k == 0 or t - self.times[k - 1] > tolerance_ns:
-            return None
-        return self.poses[k - 1]
 
 
 @register_stage("calibrate.spatial")
@@ -126,7 +121,8 @@ class SpatialCalibrationStage(Stage):
         "validation_every": Param(
             int, 4, "hold out every n-th segmented frame for validation (0: none)", min=0
         ),
-        "pose_tolerance_s": Param(float, 0.05, "largest pose age accepted for a frame, seconds", min=0.0),
+        "pose_tolerance_s": Param(float, 0.05, "largest pose gap bridged for a frame, seconds", min=0.0),
+        "us_lag_s": Param(float, 0.0, "US lag: a frame's pose is taken at log time - lag, seconds"),
         "refine": Param(bool, True, "apply the 3D wire-distance refinement after least squares"),
     }
 
@@ -155,16 +151,25 @@ class SpatialCalibrationStage(Stage):
         tol = int(self.config["pose_tolerance_s"] * 1e9)
         skipped: dict[str, int] = {}
         dots, poses = [], []
-        for t, img in self.frames:
-            pose = self.poses.at(t, tol)
-            if pose is None or not pose.valid:
+        acq = np.array([t for t, _ in self.frames], np.int64) - int(round(self.config["us_lag_s"] * 1e9))
+        pt = np.array(self.poses.times, np.int64)
+        T_all, ok_all = poses_at(
+            acq,
+            pt,
+            np.array([p.T for p in self.poses.poses]).reshape(-1, 4, 4),
+            np.array([p.valid for p in self.poses.poses], bool),
+        )
+        for k, (_t, img) in enumerate(self.frames):
+            j = int(np.searchsorted(pt, acq[k], side="right"))
+            near = j > 0 and acq[k] - pt[j - 1] <= tol
+            if not ok_all[k] or not near:
                 skipped["no_pose"] = skipped.get("no_pose", 0) + 1
                 continue
             m = match_pattern(find_dots(img, self.seg), self.geometry, self.seg)
             if m is None:
                 skipped["no_pattern"] = skipped.get("no_pattern", 0) + 1
                 continue
-            t_ref_probe = np.array(pose.T, float)
+            t_ref_probe = np.array(T_all[k], float)
             t_ref_probe[:3, 3] *= MM_PER_M
             dots.append(m)
             poses.append(np.linalg.inv(t_ref_probe) @ self.t_ref_phantom)
@@ -174,6 +179,9 @@ class SpatialCalibrationStage(Stage):
         if every > 0:
             is_val[every - 1 :: every] = True
         d, p = np.array(dots).reshape(-1, self.geometry.n_patterns, 3, 2), np.array(poses).reshape(-1, 4, 4)
+        if len(d) >= sp.MIN_FRAMES:
+            flip_p, flip_w, _scores = sp.choose_labeling(self.geometry, d[~is_val], p[~is_val])
+            d = sp.relabel(d, flip_p, flip_w)
         try:
             t_ref, t_lsq, _ = sp.fit_and_refine(self.geometry, d[~is_val], p[~is_val])
         except UserError as e:
