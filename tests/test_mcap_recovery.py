@@ -354,3 +354,25 @@ def test_unchunked_foreign_file_is_read_by_scanning(tmp_path: Path) -> None:
         got = [(t, p.value) for _, t, p in mcap_io.read(src)]  # type: ignore[attr-defined]
     assert got == [(t, float(t)) for t in range(1, 6)]
     assert src.report.out_of_order == {"/x": 3}
+
+
+def test_many_damaged_chunks_give_capped_warnings_and_one_total(tmp_path: Path) -> None:
+    full = tmp_path / "full.mcap"
+    write_chunks(full, n=600, chunk_size=600)
+    table = chunk_table(full)
+    assert len(table) > 30
+    data = bytearray(full.read_bytes())
+    for off, length, _ in table[:15]:
+        data[off + length - 10] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RecordingWarning)
+        src = McapSource(bad)
+        n = sum(1 for _ in mcap_io.read(src))
+    texts = [str(w.message) for w in caught]
+    assert n == 1200 - sum(c for _, _, c in table[:15])
+    assert sum("is damaged" in t for t in texts) == 10 and src.report.suppressed_warnings == 5
+    assert any("15 damaged chunks" in t for t in texts)
+    info = summarize(bad)
+    assert info["damage"]["bad_chunks"] == 15 and any("15 damaged chunks" in w for w in info["warnings"])

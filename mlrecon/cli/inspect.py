@@ -16,6 +16,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from mlrecon.io.mcap_io import warn_skipped
 from mlrecon.io.mcap_recover import McapSource, RecordingWarning
 
 
@@ -84,6 +85,7 @@ def summarize(path: str | Path, *, progress: bool = False) -> dict[str, Any]:
                 bar.update(src.chunks_opened, n)
         if bar is not None:
             bar.done()
+        warn_skipped(src)
         metadata = src.read_metadata()
     # Channels declared but without messages are listed too (count 0).
     for info in src.channels.values():

@@ -544,12 +544,13 @@ def read_raw(
     src = path if isinstance(path, McapSource) else McapSource(path)
     for ch, t, data in src.messages(topics, start_ns, end_ns):
         yield ch.topic, ch.schema_name, t, data
-    _warn_skipped(src)
+    warn_skipped(src)
 
 
-def _warn_skipped(src: McapSource) -> None:
+def warn_skipped(src: McapSource) -> None:
+    """After a full pass over an indexed file: one closing warning with the totals of what was skipped."""
     r = src.report
-    if r.summary and (r.bad_chunks or r.skipped_records):
+    if r.summary and (r.bad_chunks or r.skipped_records or r.suppressed_warnings):
         lost = "an unknown number of" if r.skipped_messages < 0 else str(r.skipped_messages)
         r.warn(
             f"{src.path}: {r.bad_chunks} damaged chunks ({lost} messages) and {r.skipped_records} "

@@ -39,6 +39,7 @@ OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 0x01, 0x02, 
 OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_ATTACHMENT, OP_ATTACHMENT_INDEX = 0x07, 0x08, 0x09, 0x0A
 OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET, OP_DATA_END = 0x0B, 0x0C, 0x0D, 0x0E, 0x0F
 FOOTER_RECORD_SIZE = 1 + 8 + 20
+MAX_DETAIL_WARNINGS = 10
 
 _REC_HEAD = struct.Struct("<BQ")
 _MSG_HEAD = struct.Struct("<HIQQ")
@@ -191,9 +192,20 @@ class ReadReport:
     decode_errors: int = 0
     out_of_order: dict[str, int] = dataclasses.field(default_factory=dict)
     warnings: list[str] = dataclasses.field(default_factory=list)
+    detail_warnings: int = 0
+    suppressed_warnings: int = 0
 
-    def warn(self, text: str) -> None:
-        """Record and emit one :class:`RecordingWarning`."""
+    def warn(self, text: str, *, detail: bool = False) -> None:
+        """Record and emit one :class:`RecordingWarning`.
+
+        ``detail`` warnings (one per damaged chunk or span) stop after :data:`MAX_DETAIL_WARNINGS`; the
+        rest are only counted, and the totals are always given by the closing summary warning.
+        """
+        if detail:
+            if self.detail_warnings >= MAX_DETAIL_WARNINGS:
+                self.suppressed_warnings += 1
+                return
+            self.detail_warnings += 1
         self.warnings.append(text)
         warnings.warn(text, RecordingWarning, stacklevel=3)
 
@@ -446,7 +458,9 @@ class McapSource:
                     self.report.tail_lost_bytes = self.size - pos
                     break
                 self.report.skipped_records += 1
-                self.report.warn(f"{self.path}: {nxt - pos} damaged bytes at offset {pos} skipped")
+                self.report.warn(
+                    f"{self.path}: {nxt - pos} damaged bytes at offset {pos} skipped", detail=True
+                )
                 pos = nxt
                 continue
             op, length = rec
@@ -458,7 +472,8 @@ class McapSource:
                 if nxt is not None and nxt < pos + 9 + length:
                     self.report.skipped_records += 1
                     self.report.warn(
-                        f"{self.path}: a damaged record at offset {pos}; {nxt - pos} bytes skipped"
+                        f"{self.path}: a damaged record at offset {pos}; {nxt - pos} bytes skipped",
+                        detail=True,
                     )
                     pos = nxt
                     continue
@@ -488,7 +503,9 @@ class McapSource:
                     self.report.tail_lost_bytes = self.size - pos
                     break
                 self.report.skipped_records += 1
-                self.report.warn(f"{self.path}: {nxt - pos} damaged bytes at offset {pos} skipped")
+                self.report.warn(
+                    f"{self.path}: {nxt - pos} damaged bytes at offset {pos} skipped", detail=True
+                )
                 pos = nxt
                 continue
             pos += 9 + length
@@ -496,16 +513,22 @@ class McapSource:
             self.chunks.append(run)
         for i, ch in enumerate(self.chunks):
             ch.order = i
-        self.report.chunks = sum(1 for c in self.chunks if c.chunked)
         where = "the tail" if not end_of_data else "the summary"
         lost = (
             f"; the last {self.report.tail_lost_bytes} bytes (an incomplete record) were lost"
             if self.report.tail_lost_bytes
             else ""
         )
+        damaged = ""
+        if self.report.bad_chunks or self.report.skipped_records:
+            damaged = (
+                f"; {self.report.bad_chunks} damaged chunks and {self.report.skipped_records} damaged "
+                "records were skipped"
+            )
         self.report.warn(
             f"{self.path}: no readable summary ({where} is missing or damaged): recovered {good_messages} "
-            f"messages in {self.report.chunks - self.report.bad_chunks} complete chunks by scanning{lost}"
+            f"messages in {self.report.chunks - self.report.bad_chunks} complete chunks by scanning"
+            f"{damaged}{lost}"
         )
 
     def _next_is_plausible(self, f: IO[bytes], nxt: int) -> bool:
@@ -592,7 +615,7 @@ class McapSource:
         except Corrupt as e:
             self.report.bad_chunks += 1
             self.report.skipped_messages = -1  # unknowable without an index
-            self.report.warn(f"{self.path}: chunk at offset {pos} skipped ({e})")
+            self.report.warn(f"{self.path}: chunk at offset {pos} skipped ({e})", detail=True)
             return -1
         self.chunks.append(
             ChunkRef(len(self.chunks), pos, 9 + length, t0, t1, True, verified=True, messages=n)
@@ -665,7 +688,7 @@ class McapSource:
                     self.report.skipped_messages = -1
                 what = f"{lost} messages" if lost >= 0 else "its messages"
                 self.report.warn(
-                    f"{self.path}: chunk at offset {ref.offset} is damaged ({e}); {what} skipped"
+                    f"{self.path}: chunk at offset {ref.offset} is damaged ({e}); {what} skipped", detail=True
                 )
                 return out
         else:
