@@ -31,6 +31,7 @@ Text                                   ``TextLog``
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -177,23 +178,28 @@ class RerunSink:
         self._pose_valid: dict[str, bool] = {}
         self._mask_context: set[str] = set()
         self._closed = False
+        self._lock = threading.Lock()
 
     # -----------------------------------------------------------------------------------------------------
     def log(self, topic: str, log_time_ns: int, payload: Any) -> None:
-        """Log one payload of ``topic`` at ``log_time_ns`` (nanoseconds on the ``log_time`` timeline)."""
-        self.rec.set_time(TIMELINE, timestamp=np.datetime64(int(log_time_ns), "ns"))
+        """Log one payload of ``topic`` at ``log_time_ns`` (nanoseconds on the ``log_time`` timeline).
+
+        Thread-safe; Rerun's time cursor is per thread, so it is set on every call.
+        """
         ent = entity_path(topic)
         handler = _HANDLERS.get(type(payload))
-        if handler is None:
-            self.skipped[topic] = self.skipped.get(topic, 0) + 1
-            return
-        try:
-            handler(self, topic, ent, payload)
-        except Exception as e:  # a malformed payload (wrong shape, NaN size) must not stop a run
-            n, _ = self.failed.get(topic, (0, ""))
-            self.failed[topic] = (n + 1, f"{type(e).__name__}: {e}")
-            return
-        self.counts[topic] = self.counts.get(topic, 0) + 1
+        with self._lock:
+            if handler is None:
+                self.skipped[topic] = self.skipped.get(topic, 0) + 1
+                return
+            self.rec.set_time(TIMELINE, timestamp=np.datetime64(int(log_time_ns), "ns"))
+            try:
+                handler(self, topic, ent, payload)
+            except Exception as e:  # a malformed payload (wrong shape, NaN size) must not stop a run
+                n, _ = self.failed.get(topic, (0, ""))
+                self.failed[topic] = (n + 1, f"{type(e).__name__}: {e}")
+                return
+            self.counts[topic] = self.counts.get(topic, 0) + 1
 
     # -----------------------------------------------------------------------------------------------------
     def _image(self, topic: str, ent: str, p: messages.Image) -> None:
