@@ -246,3 +246,16 @@ def test_rrd_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     )
     assert f"Rerun log in {rrd}" in capsys.readouterr().out
     assert rrd.is_file() and rrd.stat().st_size > 100
+
+
+def test_unwritable_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = make_recording(tmp_path / "in.mcap", n=2)
+    (tmp_path / "adir").mkdir()
+    assert (
+        main(["run", str(write(tmp_path, PIPE)), "--input", str(rec), "--output", str(tmp_path / "adir")])
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert "adir" in err and "cannot" in err and "Traceback" not in err
+    assert main(["run", str(write(tmp_path, PIPE)), "--input", str(rec), "--output", str(rec)]) == 2
+    assert "is the input recording" in capsys.readouterr().err

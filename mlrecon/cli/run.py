@@ -170,8 +170,11 @@ def run(args: argparse.Namespace) -> int:
         if output is not None:
             from mlrecon.io.mcap_io import Recorder
 
-            output.parent.mkdir(parents=True, exist_ok=True)
-            recorder = Recorder(output, compression=args.compression)
+            try:
+                output.parent.mkdir(parents=True, exist_ok=True)
+                recorder = Recorder(output, compression=args.compression)
+            except OSError as e:
+                raise UserError(f"--output {output}: cannot write it ({e.strerror or e})") from None
             recorder.add_metadata(
                 "mlrecon.run",
                 {
