@@ -5,6 +5,7 @@ from __future__ import annotations
 import textwrap
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +13,9 @@ from test_scheduler import REG, Log, make_recording
 
 from mlrecon.io.mcap_io import Recorder, read
 from mlrecon.runtime.channels import recording_channels
+from mlrecon.runtime.messages import Scalar
 from mlrecon.runtime.scheduler import Scheduler, StageFailed
+from mlrecon.runtime.stage import Out, OutputPort, Stage
 from mlrecon.runtime.validate import Graph, load
 
 
@@ -143,3 +146,29 @@ def test_live_feedback_port(tmp_path: Path) -> None:
         10030.0,
         10040.0,
     ]
+
+
+class Stalling(Stage):
+    """A device that stops delivering for a while (the sleep stands for a blocked driver)."""
+
+    outputs = {"v": OutputPort(Scalar)}
+
+    def generate(self) -> Iterator[Out]:
+        for i in range(3):
+            yield Out("v", i * 10_000_000, Scalar(float(i)))
+        time.sleep(0.6)
+        yield Out("v", 30_000_000, Scalar(3.0))
+
+
+def test_a_stream_that_stops_is_reported(tmp_path: Path) -> None:
+    text = (
+        "stages:\n  - {name: dev, uses: t.stall, outputs: {v: /v}}\n"
+        "  - {name: p, uses: util.passthrough, inputs: {in: /v}, outputs: {out: /w}}\n"
+    )
+    p = tmp_path / "g.yaml"
+    p.write_text(text)
+    g = load(p, [], {}, {**REG, "t.stall": Stalling})
+    res = Scheduler(g, mode="live", stall_s=0.2).run()
+    assert res.error is None and res.stats[1]["messages_in"] == 4
+    assert any("source 'dev' has delivered nothing for 0.2 s" in w for w in res.warnings), res.warnings
+    assert any("source 'dev' resumed after" in w for w in res.warnings), res.warnings

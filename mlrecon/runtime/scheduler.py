@@ -305,6 +305,11 @@ class Scheduler:
     cache_dir : Path
     duration_s : float, optional
         Live / realtime: stop after this much wall time.
+    stats_interval_s : float
+        Live / realtime: how often ``/runtime/stats`` is written, wall seconds.
+    stall_s : float
+        Live / realtime: warn when a source (or the recording) has delivered nothing for this long, and
+        again when it resumes.
     log : callable
         Warnings.
     """
@@ -321,6 +326,7 @@ class Scheduler:
         cache_dir: Path = Path(".mlrecon-cache"),
         duration_s: float | None = None,
         stats_interval_s: float = 1.0,
+        stall_s: float = 2.0,
         log: Callable[[str], None] | None = None,
         progress: Callable[[int, int | None], None] | None = None,
     ) -> None:
@@ -335,6 +341,7 @@ class Scheduler:
         self.cache_dir = cache_dir
         self.duration_s = duration_s
         self.stats_interval_s = stats_interval_s
+        self.stall_s = stall_s
         self.warnings: list[str] = []
         self.warning_count = 0
         self._log = log
@@ -628,6 +635,8 @@ class _LiveEngine:
             self.queues[r.node.index] = {p: PortQueue(ip, r.stats, ev) for p, ip in r.node.ports.items()}
         self.failure: StageFailed | None = None
         self.wall0 = time.monotonic()
+        self.last_seen: dict[str, float] = {}
+        self.stalled: set[str] = set()
 
     def _done_one(self, n: int = 1) -> None:
         self.inflight -= n
@@ -707,25 +716,58 @@ class _LiveEngine:
                     fut.cancel()
                     return
 
+    def _seen(self, producer: str) -> None:
+        """A producer delivered a message: note when, and report the end of a stall."""
+        now = time.monotonic()
+        if producer in self.stalled:
+            self.stalled.discard(producer)
+            self.s.warn(f"{producer} resumed after {now - self.last_seen[producer]:.1f} s without messages")
+        self.last_seen[producer] = now
+
     def produce_recording(self) -> None:
+        if self.s.input_path is None or not self.s.graph.from_recording:
+            return
+        name = "the input recording"
+        self._seen(name)
         t_first: int | None = None
-        for topic, schema, t, data in self.s._recording():
-            if t_first is None:
-                t_first = t
-            if not self._pace(t, t_first):
-                return
-            self._submit(topic, t, None, (schema, data))
+        try:
+            for topic, schema, t, data in self.s._recording():
+                if t_first is None:
+                    t_first = t
+                if not self._pace(t, t_first):
+                    return
+                self._seen(name)
+                self._submit(topic, t, None, (schema, data))
+        finally:
+            self.last_seen.pop(name, None)
 
     def produce_source(self, r: Runner) -> None:
+        name = f"source {r.name!r}"
+        self._seen(name)
         t_first: int | None = None
-        for o in r.generate():
-            if t_first is None:
-                t_first = o.log_time_ns
-            if not self._pace(o.log_time_ns, t_first):
-                return
-            ch = r.out_channel.get(o.port)
-            if ch is not None:
-                self._submit(ch, o.log_time_ns, o.payload, None)
+        try:
+            for o in r.generate():
+                if t_first is None:
+                    t_first = o.log_time_ns
+                if not self._pace(o.log_time_ns, t_first):
+                    return
+                self._seen(name)
+                ch = r.out_channel.get(o.port)
+                if ch is not None:
+                    self._submit(ch, o.log_time_ns, o.payload, None)
+        finally:
+            self.last_seen.pop(name, None)
+
+    async def _watchdog(self) -> None:
+        """Warn once per stall when a producer has delivered nothing for ``stall_s``."""
+        limit = self.s.stall_s
+        while True:
+            await asyncio.sleep(max(0.02, limit / 4))
+            now = time.monotonic()
+            for name, last in list(self.last_seen.items()):
+                if now - last >= limit and name not in self.stalled:
+                    self.stalled.add(name)
+                    self.s.warn(f"{name} has delivered nothing for {limit:.1f} s (stream stopped?)")
 
     async def _producer(self, fn: Callable[..., None], *args: Any) -> None:
         try:
@@ -743,6 +785,7 @@ class _LiveEngine:
         s = self.s
         tasks = [asyncio.create_task(self.stage_task(r)) for r in s.runners if not r.node.cls.is_source()]
         stats = asyncio.create_task(self._stats_loop())
+        watchdog = asyncio.create_task(self._watchdog())
         producers = [asyncio.create_task(self._producer(self.produce_recording))]
         producers += [
             asyncio.create_task(self._producer(self.produce_source, r))
@@ -769,9 +812,9 @@ class _LiveEngine:
             self.failure = e
         finally:
             s._end.set()  # ends end_wait's thread and any producer still pacing
-            for t in tasks + [stats]:
+            for t in tasks + [stats, watchdog]:
                 t.cancel()
-            await asyncio.gather(*tasks, stats, *producers, end_wait, return_exceptions=True)
+            await asyncio.gather(*tasks, stats, watchdog, *producers, end_wait, return_exceptions=True)
         if self.failure is not None:
             raise self.failure
 
