@@ -69,11 +69,14 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
                     (scene.probe_mesh, poses[k], None),
                     (scene.hand.mesh(flex[k]), poses[k], None),
                 ],
-                scene.K, w, h, background=(40, 40, 45),
+                scene.K,
+                w,
+                h,
+                background=(40, 40, 45),
             )
         )
     naive_ms = (time.perf_counter() - t2) / n_cmp * 1e3
-    same = all(np.array_equal(a.result.depth, b.depth) for a, b in zip(ours, naive, strict=True))
+    same = all(np.array_equal(a.depth, b.depth) for a, b in zip(ours, naive, strict=True))
     n_cam = res["messages"]["/camera/color"]
     n_us = res["messages"]["/us/image"]
     return {

@@ -118,7 +118,8 @@ class DepthNoiseModel:
         depth : ndarray
             (H, W) float clean depth z, metres; 0 = nothing.
         normals : ndarray
-            (H, W, 3) unit camera-frame normals (facing the camera); used for the incidence angle.
+            (H, W, 3) unit camera-frame normals (facing the camera); used for the incidence angle when
+            ``theta`` is not given.
         K : ndarray
             (3, 3) intrinsics, pixels (rays for the incidence angle, focal length for the shadow width).
         rng : numpy.random.Generator

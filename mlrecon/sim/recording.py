@@ -401,11 +401,9 @@ class Simulation:
             if fr.box is not None:
                 u0, v0, u1, v1 = fr.box
                 sl = (slice(v0, v1), slice(u0, u1))
-                sigma[sl] = depth_model.sigma(fr.result.depth[sl], fr.theta[sl])
-            depth = depth_model.apply(
-                fr.result.depth, fr.result.normals, self.K, self._rngs["depth"], fr.theta, sigma
-            )
-            color = color_model.apply(fr.result.color, float(gains[k]), self._rngs["color"])
+                sigma[sl] = depth_model.sigma(fr.depth[sl], fr.theta[sl])
+            depth = depth_model.apply(fr.depth, np.zeros(0), self.K, self._rngs["depth"], fr.theta, sigma)
+            color = color_model.apply(fr.color, float(gains[k]), self._rngs["color"])
             active = [e.kind for e in self.faults if e.t0 <= t < e.t1]
             truth = {
                 "t": t,

@@ -16,7 +16,7 @@ from scipy import ndimage
 
 from mlrecon.geometry.transforms import invert, look_at, make_T, so3_exp
 from mlrecon.render.mesh import Mesh, make_box
-from mlrecon.render.rasterizer import RenderResult, composite, render_scene
+from mlrecon.render.rasterizer import RenderResult, composite, rasterize_triangles, render_scene
 from mlrecon.sim.camera import incidence_angles
 from mlrecon.sim.hand import HandModel, occluder_mesh
 from mlrecon.sim.phantom import Phantom
@@ -30,26 +30,32 @@ class FrameRender:
 
     Attributes
     ----------
-    result : RenderResult
-        Colour, depth, normals and object ids (``PROBE``, ``HAND``...) of the whole scene.
+    color : ndarray
+        (H, W, 3) uint8 shaded colour of the whole scene.
+    depth : ndarray
+        (H, W) float32 clean depth, metres, 0 where nothing.
+    object_id : ndarray
+        (H, W) int16 visible object (``TABLE``, ``PHANTOM``, ``PROBE``, ``HAND``, ``OCCLUDER``), -1 none.
+    theta : ndarray
+        (H, W) float32 incidence angle of every pixel, radians (for the depth noise).
     probe_mask : ndarray
         (H, W) bool, the visible probe pixels.
     visible_fraction : float
         Visible probe pixels over the probe's pixels when nothing occludes it (0 if it is out of view).
     probe_pixels : int
         Pixels the probe would cover unoccluded.
-    theta : ndarray
-        (H, W) float32 incidence angle of every pixel, radians (for the depth noise).
     box : tuple or None
         (u0, v0, u1, v1) pixel box where the moving objects were drawn (outside it the frame is the static
         render), None when they are off-screen.
     """
 
-    result: RenderResult
+    color: np.ndarray
+    depth: np.ndarray
+    object_id: np.ndarray
+    theta: np.ndarray
     probe_mask: np.ndarray
     visible_fraction: float
     probe_pixels: int
-    theta: np.ndarray
     box: tuple[int, int, int, int] | None = None
 
 
@@ -161,14 +167,7 @@ class FreehandScene:
         if occluder_slide > 0:
             items.append((self.occluder, self.occluder_pose(T_C_P, occluder_slide), None))
         bg = self.background
-        res = RenderResult(
-            bg.color.copy(),
-            bg.depth.copy(),
-            bg.mask.copy(),
-            bg.face_id.copy(),
-            bg.object_id.copy(),
-            bg.normals.copy(),
-        )
+        color, depth, obj = bg.color.copy(), bg.depth.copy(), bg.object_id.copy()
         box = self._crop(items)
         theta = self.theta_bg.copy()
         full = 0
@@ -179,21 +178,19 @@ class FreehandScene:
             Kc[1, 2] -= v0
             w, h = u1 - u0, v1 - v0
             over = render_scene(items, Kc, w, h)
-            alone = render_scene([(self.probe_mesh, T_C_P, None)], Kc, w, h)
-            full = int(alone.mask.sum())
+            v = self.probe_mesh.vertices @ T_C_P[:3, :3].T + T_C_P[:3, 3]
+            _, alone = rasterize_triangles(v[self.probe_mesh.faces], Kc, w, h)
+            full = int((alone >= 0).sum())
             sl = (slice(v0, v1), slice(u0, u1))
             base = RenderResult(
                 bg.color[sl], bg.depth[sl], bg.mask[sl], bg.face_id[sl], bg.object_id[sl], bg.normals[sl]
             )
             merged = composite(base, over, object_offset=PROBE)
-            res.color[sl] = merged.color
-            res.depth[sl] = merged.depth
-            res.mask[sl] = merged.mask
-            res.face_id[sl] = merged.face_id
-            res.object_id[sl] = merged.object_id
-            res.normals[sl] = merged.normals
+            color[sl] = merged.color
+            depth[sl] = merged.depth
+            obj[sl] = merged.object_id
             theta[sl] = incidence_angles(merged.normals, self.K, u0, v0, (self.width, self.height))
-        mask = res.object_id == PROBE
+        mask = obj == PROBE
         # The static scene can hide the probe too: visibility counts against the probe alone.
         vis = float(mask.sum()) / full if full else 0.0
-        return FrameRender(res, mask, vis, full, theta, box)
+        return FrameRender(color, depth, obj, theta, mask, vis, full, box)
