@@ -2,6 +2,7 @@
 
 Reports the end-to-end wall time of ``write_recording`` (render, sensor noise, B-mode, protobuf encoding,
 zstd MCAP writing), its ratio to the simulated duration (``realtime_ratio`` < 1 is faster than real time),
+the CPU time of this process (``cpu_s``: less sensitive than wall time to other jobs on a shared machine),
 the file size, and a per-frame split. The baseline, measured on the same frames in the same run, is the
 naive renderer: the whole scene (table, phantom, probe, hand) re-rasterised at full frame every frame, against
 ours (static scene rendered once, moving objects rasterised in their pixel box and z-merged);
@@ -40,9 +41,9 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     )
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "bench.mcap"
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = write_recording(cfg, out, write_labels=False)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         size = out.stat().st_size
     # Render comparison on the same frames: ours (static + crop) vs the naive full re-render.
     sim = Simulation(SimConfig(**{**cfg.__dict__, "seconds": max(n_cmp / cfg.camera_hz, 0.1)}))
@@ -86,6 +87,8 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
         "us_frames": n_us,
         "wall_s": round(wall, 3),
         "realtime_ratio": round(wall / seconds, 4),
+        "cpu_s": round(cpu, 3),
+        "cpu_realtime_ratio": round(cpu / seconds, 4),
         "within_60s_for_10s": bool(wall / seconds * 10.0 <= 60.0),
         "file_mb": round(size / 1e6, 2),
         "mb_per_s": round(size / 1e6 / seconds, 2),
