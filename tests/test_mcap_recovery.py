@@ -376,3 +376,21 @@ def test_many_damaged_chunks_give_capped_warnings_and_one_total(tmp_path: Path) 
     assert any("15 damaged chunks" in t for t in texts)
     info = summarize(bad)
     assert info["damage"]["bad_chunks"] == 15 and any("15 damaged chunks" in w for w in info["warnings"])
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_a_flipped_byte_in_incompressible_data_is_caught(tmp_path: Path, compression: str) -> None:
+    """Stored (raw) blocks decompress whatever their bytes: the frame checksum or the CRC must catch it."""
+    path = tmp_path / "noise.mcap"
+    rng = np.random.default_rng(1)
+    with mcap_io.Recorder(path, compression=compression, chunk_size=20_000, flush_interval_s=None) as rec:
+        for i in range(40):
+            rec.write("/us/image", i, m.Image(rng.integers(0, 256, (64, 64), dtype=np.uint8)))
+    table = chunk_table(path)
+    data = bytearray(path.read_bytes())
+    off, length, count = table[1]
+    data[off + length // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    src = McapSource(path)
+    assert len(quiet_read(src)) == 40 - count
+    assert src.report.bad_chunks == 1

@@ -182,7 +182,10 @@ class Recorder:
             self.path = None
             self._stream = path  # type: ignore[assignment]
         self._compression = compression
-        self._zstd = zstandard.ZstdCompressor(level=level) if compression == "zstd" else None
+        # Frame checksums (XXH64 / XXH32, several GB/s) let readers skip the slower chunk CRC32 check.
+        self._zstd = (
+            zstandard.ZstdCompressor(level=level, write_checksum=True) if compression == "zstd" else None
+        )
         self._chunk_size = int(chunk_size)
         self._span_ns = None if chunk_span_s is None else int(chunk_span_s * 1e9)
         self._flush_interval = flush_interval_s
@@ -364,7 +367,7 @@ class Recorder:
             payload.append(cobj.flush())
             comp_name = "zstd"
         elif self._compression == "lz4":
-            lzc = lz4.frame.LZ4FrameCompressor()
+            lzc = lz4.frame.LZ4FrameCompressor(content_checksum=True)
             payload = [lzc.begin(usize)] + [lzc.compress(part) for part in c.parts] + [lzc.flush()]
             comp_name = "lz4"
         else:

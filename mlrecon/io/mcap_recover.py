@@ -260,6 +260,15 @@ def _decompress(compression: str, data: bytes | memoryview, size: int, limit: in
     return pieces[0] if len(pieces) == 1 else b"".join(pieces)
 
 
+def _frame_checksummed(compression: str, data: bytes) -> bool:
+    """Whether a chunk's compressed frame carries its own content checksum (checked while decompressing)."""
+    if compression == "zstd":
+        return len(data) > 4 and data[:4] == b"\x28\xb5\x2f\xfd" and bool(data[4] & 0x04)
+    if compression == "lz4":
+        return len(data) > 4 and data[:4] == b"\x04\x22\x4d\x18" and bool(data[4] & 0x04)
+    return False
+
+
 def _lz4_content_size(data: bytes | memoryview) -> int | None:
     """The content size an LZ4 frame header declares, or None (no frame magic, or no size field)."""
     if len(data) < 14 or bytes(data[:4]) != b"\x04\x22\x4d\x18" or not data[4] & 0x08:
@@ -643,8 +652,9 @@ class McapSource:
         if n > self.max_chunk_bytes:
             raise Corrupt(f"chunk holds {n} compressed bytes, over the {self.max_chunk_bytes}-byte limit")
         f.seek(pos + 9 + c.pos)
-        records = _decompress(comp, f.read(n), usize, self.max_chunk_bytes)
-        if self.validate_crcs and crc and zlib.crc32(records) != crc:
+        data = f.read(n)
+        records = _decompress(comp, data, usize, self.max_chunk_bytes)
+        if self.validate_crcs and crc and not _frame_checksummed(comp, data) and zlib.crc32(records) != crc:
             raise Corrupt("chunk CRC mismatch")
         return t0, t1, records
 
