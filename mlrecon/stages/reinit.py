@@ -37,9 +37,9 @@ class GlobalReinit(Stage):
     params = {
         "n_views": Param(int, 500, "view-model viewpoints (shared cache with track.icg)", min=20),
         "n_points": Param(int, 200, "points per view", min=20),
-        "n_inplane": Param(int, 8, "in-plane rotations per view", min=1),
-        "n_candidates": Param(int, 48, "coarse hypotheses given a quick refinement", min=1),
-        "n_refine": Param(int, 4, "hypotheses fully refined and render-scored", min=1),
+        "n_inplane": Param(int, 12, "in-plane rotations per view", min=1),
+        "n_candidates": Param(int, 96, "coarse hypotheses given a quick refinement", min=1),
+        "n_refine": Param(int, 3, "hypotheses fully refined and render-scored", min=1),
         "min_score": Param(float, 0.5, "lowest IoU x depth-agreement score accepted", min=0.0, max=1.0),
         "d_min": Param(float, 0.1, "nearest valid depth, metres", min=0.0),
         "d_max": Param(float, 2.0, "farthest valid depth, metres", min=0.0),

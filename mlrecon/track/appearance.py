@@ -184,7 +184,19 @@ class ReferenceAppearance:
             (H, W) bool mask.
         """
         if self.h_bg is None:
+            # first frame: a background model from the whole frame, then one from outside a first mask
             self._update_background(rgb, None)
+            first = self._segment(rgb, depth, K)
+            self.h_bg = None
+            self._update_background(
+                rgb, ndimage.binary_dilation(first, iterations=4) if first.any() else None
+            )
+        m = self._segment(rgb, depth, K)
+        self._update_background(rgb, ndimage.binary_dilation(m, iterations=4) if m.any() else None)
+        self.last_mask = m
+        return m
+
+    def _segment(self, rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray | None) -> np.ndarray:
         prob = self.probability(rgb)
         m = prob > self.p.threshold
         if self.p.use_depth and depth is not None and K is not None:
@@ -214,6 +226,4 @@ class ReferenceAppearance:
                     keep = list(idx[close & (sizes >= self.p.min_area_px)])
                 m = np.isin(lab, keep)
                 m = ndimage.binary_fill_holes(m)
-        self._update_background(rgb, ndimage.binary_dilation(m, iterations=4) if m.any() else None)
-        self.last_mask = m
-        return m
+        return np.asarray(m, bool)

@@ -8,8 +8,10 @@
    the mask on a measured depth that agrees (truncated absolute depth error), its contour points on the
    mask's boundary (truncated distance transform).
 3. The best ``n_candidates`` get a quick depth-only ICG refinement and are re-scored the same way; the
-   best ``n_refine`` of those are refined fully (depth and region terms) and scored by rendering the
-   mesh: mask IoU with the segmentation times the truncated depth agreement in their overlap.
+   best ``n_refine`` of those, and their twins turned by 180 degrees about the probe axis (the near
+   symmetry of every linear probe), are refined fully (depth and region terms) and scored by rendering the
+   mesh (:func:`render_score`: mask IoU, depth agreement and, where the mesh has colours, colour
+   agreement).
 """
 
 from __future__ import annotations
@@ -133,12 +135,23 @@ def coarse_scores(
 
 
 def render_score(
-    mesh: Mesh, T: np.ndarray, mask: np.ndarray, depth: np.ndarray, K: np.ndarray, trunc_m: float = 0.01
+    mesh: Mesh,
+    T: np.ndarray,
+    mask: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    trunc_m: float = 0.01,
+    color: np.ndarray | None = None,
+    trunc_rgb: float = 60.0,
 ) -> tuple[float, float, float]:
-    """(score, IoU, depth agreement) of pose ``T`` by rendering the mesh; score = IoU * depth agreement.
+    """(score, IoU, depth agreement) of pose ``T`` by rendering the mesh.
 
-    Rendered pixels behind a nearer measurement (an occluder such as the hand, by more than ``trunc_m``)
-    are left out of the IoU, so that a correct pose of a partly hidden probe still scores high.
+    ``score = IoU * depth agreement * (0.5 + 0.5 * colour agreement)``, the colour agreement (1 without
+    ``color``) being the truncated RGB match (after one gain for the exposure) of the rendered mesh colours
+    with the observed colours where both see the probe: it tells a pose from its near-symmetric twin (a probe turned by 180
+    degrees about its axis) when the mesh carries colours. Rendered pixels behind a nearer measurement (an
+    occluder such as the hand, by more than ``trunc_m``) are left out of the IoU, so that a correct pose of
+    a partly hidden probe still scores high.
     """
     H, W = mask.shape
     r = render(mesh, T, K, W, H)
@@ -152,7 +165,14 @@ def render_score(
         return 0.0, iou, 0.0
     dz = np.abs(r.depth[both].astype(np.float64) - depth[both])
     dscore = float(np.mean(1.0 - np.minimum(dz, trunc_m) / trunc_m))
-    return iou * dscore, iou, dscore
+    cscore = 1.0
+    if color is not None:
+        obs = color[both].astype(np.float64)
+        ren = r.color[both].astype(np.float64)
+        gain = obs.mean() / max(ren.mean(), 1.0)  # exposure / lighting level
+        dc = np.abs(obs - gain * ren).sum(axis=-1)
+        cscore = float(np.mean(1.0 - np.minimum(dc, trunc_rgb) / trunc_rgb))
+    return iou * dscore * (0.5 + 0.5 * cscore), iou, dscore
 
 
 def global_search(
@@ -163,9 +183,9 @@ def global_search(
     color: np.ndarray | None,
     K: np.ndarray,
     *,
-    n_inplane: int = 8,
-    n_candidates: int = 48,
-    n_refine: int = 4,
+    n_inplane: int = 12,
+    n_candidates: int = 96,
+    n_refine: int = 3,
     refine_frames: int = 3,
     d_min: float = 0.1,
     d_max: float = 2.0,
@@ -252,13 +272,24 @@ def global_search(
     # stage 3: full refinement and a rendered score of the best few
     cfg = ICGConfig(use_region=color is not None, min_valid_fraction=0.0, min_valid_points=0)
     best = SearchResult(None, 0.0, 0.0, 0.0, len(R))
-    for _, T0 in refined[:n_refine]:
+    flip = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
+
+    def refine_and_score(T0: np.ndarray) -> tuple[float, np.ndarray]:
+        nonlocal best
         tr = ICGTracker(vm, K, cfg)
         tr.reset(T0, color)
         T = T0
         for _ in range(refine_frames):
             T = tr.track(img, depth32).T
-        score, iou, ds = render_score(mesh, T, m, depth, K)
+        score, iou, ds = render_score(mesh, T, m, depth, K, color=color)
         if score > best.score:
             best = SearchResult(T, score, iou, ds, len(R))
+        return score, T
+
+    for _, T_c in refined[:n_refine]:
+        # each candidate and its twin turned by 180 degrees about the probe axis (z of {P}), each refined
+        # and then its refined result's twin too: every linear probe is nearly symmetric under that turn
+        for T_start in (T_c, T_c @ flip):
+            _, T_a = refine_and_score(T_start)
+            refine_and_score(T_a @ flip)
     return best
