@@ -9,13 +9,14 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import pytest
 from test_scheduler import REG, Log, make_recording
 
 from mlrecon.io.mcap_io import Recorder, read
 from mlrecon.runtime.channels import recording_channels
 from mlrecon.runtime.messages import Scalar
-from mlrecon.runtime.scheduler import Scheduler, StageFailed
-from mlrecon.runtime.stage import Out, OutputPort, Stage
+from mlrecon.runtime.scheduler import Scheduler, SetupFailed, StageFailed
+from mlrecon.runtime.stage import InputPort, Out, OutputPort, Stage, StageConfigError
 from mlrecon.runtime.validate import Graph, load
 
 
@@ -172,3 +173,36 @@ def test_a_stream_that_stops_is_reported(tmp_path: Path) -> None:
     assert res.error is None and res.stats[1]["messages_in"] == 4
     assert any("source 'dev' has delivered nothing for 0.2 s" in w for w in res.warnings), res.warnings
     assert any("source 'dev' resumed after" in w for w in res.warnings), res.warnings
+
+
+def test_live_restart_whose_setup_fails_ends_the_run(tmp_path: Path) -> None:
+    class FailsOnRestart(Stage):
+        """Raises on its 2nd message; its setup fails from the second instance on."""
+
+        inputs = {"x": InputPort(Scalar)}
+        created = 0
+
+        def setup(self) -> None:
+            FailsOnRestart.created += 1
+            if FailsOnRestart.created > 1:
+                raise StageConfigError("no second chance")
+            self.n = 0
+
+        def process(self, port: str, log_time_ns: int, payload: Any) -> list[Out]:
+            self.n += 1
+            if self.n == 2:
+                raise RuntimeError("boom")
+            return []
+
+    text = (
+        "stages:\n  - {name: src, uses: source.synthetic, outputs: {value: /v},"
+        " params: {rate_hz: 50, duration_s: 0, images: false}}\n"
+        "  - {name: f, uses: t.frestart, inputs: {x: /v}, on_error: restart}\n"
+    )
+    p = tmp_path / "g.yaml"
+    p.write_text(text)
+    g = load(p, [], {}, {**REG, "t.frestart": FailsOnRestart})
+    t0 = time.monotonic()
+    with pytest.raises(SetupFailed, match="no second chance"):
+        Scheduler(g, mode="live").run()
+    assert time.monotonic() - t0 < 5.0

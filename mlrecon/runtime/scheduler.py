@@ -633,7 +633,7 @@ class _LiveEngine:
             ev = asyncio.Event()
             self.ready[r.node.index] = ev
             self.queues[r.node.index] = {p: PortQueue(ip, r.stats, ev) for p, ip in r.node.ports.items()}
-        self.failure: StageFailed | None = None
+        self.failure: Exception | None = None  # the first failure; raised after the clean-up
         self.wall0 = time.monotonic()
         self.last_seen: dict[str, float] = {}
         self.stalled: set[str] = set()
@@ -681,9 +681,8 @@ class _LiveEngine:
             t, _, channel, payload = best.pop()
             try:
                 outs = await asyncio.to_thread(r.process, best_port, channel, t, payload)
-            except StageFailed as e:
-                self.failure = e
-                self.s._end.set()
+            except Exception as e:  # noqa: BLE001 - StageFailed, SetupFailed on restart, or a runtime bug
+                self._fail(e)
                 self._done_one()
                 return
             for o in outs:
@@ -769,12 +768,17 @@ class _LiveEngine:
                     self.stalled.add(name)
                     self.s.warn(f"{name} has delivered nothing for {limit:.1f} s (stream stopped?)")
 
+    def _fail(self, error: Exception) -> None:
+        """Remember the first failure and end the run (no task may wait forever on a dead one)."""
+        if self.failure is None:
+            self.failure = error
+        self.s._end.set()
+
     async def _producer(self, fn: Callable[..., None], *args: Any) -> None:
         try:
             await asyncio.to_thread(fn, *args)
-        except StageFailed as e:
-            self.failure = e
-            self.s._end.set()
+        except Exception as e:  # noqa: BLE001
+            self._fail(e)
 
     async def _stats_loop(self) -> None:
         while True:
@@ -808,8 +812,8 @@ class _LiveEngine:
                         if ch is not None:
                             await self.publish(ch, o.log_time_ns, o.payload, None)
                     await self._drain(end_wait)
-        except StageFailed as e:
-            self.failure = e
+        except Exception as e:  # noqa: BLE001
+            self._fail(e)
         finally:
             s._end.set()  # ends end_wait's thread and any producer still pacing
             for t in tasks + [stats, watchdog]:
