@@ -149,9 +149,9 @@ def render_score(
     ``score = IoU * depth agreement * (0.5 + 0.5 * colour agreement)``, the colour agreement (1 without
     ``color``) being the truncated RGB match (after one gain for the exposure) of the rendered mesh
     colours with the observed colours where both see the probe: it tells a pose from its near-symmetric
-    twin (a probe turned by 180 degrees about its axis) when the mesh carries colours. Rendered pixels behind a nearer measurement (an
-    occluder such as the hand, by more than ``trunc_m``) are left out of the IoU, so that a correct pose of
-    a partly hidden probe still scores high.
+    twin (a probe turned by 180 degrees about its axis) when the mesh carries colours. Rendered pixels
+    behind a nearer measurement (an occluder such as the hand, by more than ``trunc_m``) are left out of
+    the IoU, so that a correct pose of a partly hidden probe still scores high.
     """
     H, W = mask.shape
     r = render(mesh, T, K, W, H)
