@@ -116,17 +116,15 @@ class Document:
             p = p[:-1]
         return self._marks.get((), Loc(self.file, 1, 1))
 
-    def set(self, path: Path_, value: Any, loc: Loc) -> None:
-        """Set the value at ``path`` (creating mappings on the way) and record where it came from."""
-        node = self.data
-        for k in path[:-1]:
-            if isinstance(node, dict):
-                node = node.setdefault(k, {})
-            else:
-                node = node[k]  # type: ignore[index]
-        node[path[-1]] = value  # type: ignore[index]
+    def mark(self, path: Path_, loc: Loc) -> None:
+        """Record that the value (and key) at ``path`` came from ``loc`` (a ``--set`` argument)."""
         self._marks[tuple(path)] = loc
         self._key_marks[tuple(path)] = loc
+
+    def mark_missing(self, path: Path_, loc: Loc) -> None:
+        """Like :meth:`mark` for ``path`` and its parents, but only where no position is known yet."""
+        for i in range(1, len(path) + 1):
+            self._marks.setdefault(tuple(path[:i]), loc)
 
 
 def _loc(file: str, mark: Any) -> Loc:
@@ -279,6 +277,7 @@ class GraphSpec:
         Top-level keys other than ``stages`` (``probe``, ``seed``, ``record``, and whatever stages share).
     stages : list of StageSpec
     doc : Document
+    from_cli : set
     """
 
     file: str
@@ -286,6 +285,8 @@ class GraphSpec:
     settings: dict[str, Any]
     stages: list[StageSpec]
     doc: Document
+    from_cli: set[Path_] = dataclasses.field(default_factory=set)
+    """Document paths whose values came from ``--set`` (their relative paths resolve against the cwd)."""
 
     @property
     def seed(self) -> int:

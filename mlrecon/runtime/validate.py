@@ -133,7 +133,7 @@ def apply_sets(spec: GraphSpec, sets: list[str] | tuple[str, ...]) -> list[Probl
     """
     problems: list[Problem] = []
     names = {s.name: s for s in spec.stages}
-    spec_cli = _cli_paths(spec)
+    spec_cli = spec.from_cli
     for arg in sets:
         where = Loc(f"--set {arg}")
         if "=" not in arg:
@@ -157,8 +157,7 @@ def apply_sets(spec: GraphSpec, sets: list[str] | tuple[str, ...]) -> list[Probl
                 continue
             stage.params[param] = value
             path: Path_ = stage.path + ("params", param)
-            spec.doc._marks[path] = where
-            spec.doc._key_marks[path] = where
+            spec.doc.mark(path, where)
             spec_cli.add(path)
             continue
         parts = tuple(key.split("."))
@@ -179,25 +178,15 @@ def apply_sets(spec: GraphSpec, sets: list[str] | tuple[str, ...]) -> list[Probl
             problems.append(Problem(where, f"setting {'.'.join(parts[:-1])} is not a mapping"))
             continue
         node[parts[-1]] = value
-        for i in range(1, len(parts) + 1):
-            spec.doc._marks.setdefault(parts[:i], where)
-        spec.doc._marks[parts] = where
-        spec.doc._key_marks[parts] = where
+        spec.doc.mark_missing(parts, where)
+        spec.doc.mark(parts, where)
         spec_cli.add(parts)
         _check_settings(spec.doc, {parts[0]: spec.settings[parts[0]]}, problems)
     return problems
 
 
-def _cli_paths(spec: GraphSpec) -> set[Path_]:
-    s: set[Path_] | None = getattr(spec, "_cli_paths", None)
-    if s is None:
-        s = set()
-        spec._cli_paths = s  # type: ignore[attr-defined]
-    return s
-
-
 def _resolve(spec: GraphSpec, path: Path_, value: str) -> str:
-    base = Path.cwd() if path in _cli_paths(spec) else spec.base_dir
+    base = Path.cwd() if path in spec.from_cli else spec.base_dir
     p = Path(value).expanduser()
     return str(p if p.is_absolute() else (base / p).resolve())
 
