@@ -217,7 +217,26 @@ def test_render_speed_small_crop() -> None:
     Kc[0, 2] -= 250
     Kc[1, 2] -= 160
     render(probe, T, Kc, 128, 128)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for _ in range(10):
         render(probe, T, Kc, 128, 128)
-    assert (time.perf_counter() - t0) / 10 < 0.05  # a few ms normally; generous for a shared machine
+    assert (time.process_time() - t0) / 10 < 0.05  # CPU time: a few ms; generous for a shared machine
+
+
+def test_back_face_culling_same_depth_on_closed_mesh() -> None:
+    rng = np.random.default_rng(21)
+    probe = make_linear_probe()
+    for _ in range(3):
+        T = random_pose(rng, 0.5)
+        a = render(probe, T, K, 320, 240)
+        b = render(probe, T, K, 320, 240, cull_back=True)
+        assert np.array_equal(a.depth, b.depth) and np.array_equal(a.mask, b.mask)
+    # A single triangle seen from behind disappears.
+    tri = Mesh(np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], float), np.array([[0, 1, 2]]))
+    T = make_T(np.eye(3), [0, 0, 0.5])
+    assert render(tri, T, K, 320, 240).mask.any()
+    front = render(tri, T, K, 320, 240, cull_back=True).mask.any()
+    back = render(
+        tri.transformed(make_T(so3_exp(np.array([np.pi, 0, 0])), [0, 0, 0])), T, K, 320, 240, cull_back=True
+    ).mask.any()
+    assert front != back

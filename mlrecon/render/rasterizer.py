@@ -70,6 +70,7 @@ def rasterize_triangles(
     *,
     near: float = 1e-3,
     max_candidates: int = 2_000_000,
+    cull_back: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Depth-buffer triangles given in the camera frame.
 
@@ -85,6 +86,9 @@ def rasterize_triangles(
         Triangles with a vertex at z < near (metres) are skipped.
     max_candidates : int
         Upper bound on (triangle, pixel) candidates evaluated at once (memory ~ 80 bytes each).
+    cull_back : bool
+        Skip triangles facing away from the camera (counter-clockwise = outward winding). About halves the
+        work for closed, consistently wound meshes; leave it off for open or inconsistently wound ones.
 
     Returns
     -------
@@ -101,6 +105,9 @@ def rasterize_triangles(
         return zbuf.reshape(H, W), fbuf.reshape(H, W)
     z = tri[:, :, 2]
     keep = np.all(z > near, axis=1)
+    if cull_back:
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        keep &= np.einsum("ij,ij->i", n, tri[:, 0]) < 0
     idx = np.nonzero(keep)[0]
     tri, z = tri[keep], z[keep]
     uvw = tri @ np.asarray(K, float).T
@@ -203,6 +210,7 @@ def render_scene(
     background: Sequence[int] = (0, 0, 0),
     ambient: float = 0.35,
     near: float = 1e-3,
+    cull_back: bool = False,
 ) -> RenderResult:
     """Render several meshes, each at its own pose, into one image with a shared z-buffer.
 
@@ -221,6 +229,8 @@ def render_scene(
         Ambient share of the flat headlight shading, in [0, 1].
     near : float
         Near distance, metres; triangles closer than this are skipped.
+    cull_back : bool
+        Skip back faces (see :func:`rasterize_triangles`).
 
     Returns
     -------
@@ -243,7 +253,7 @@ def render_scene(
         fidx.append(np.arange(m, dtype=np.int32))
     H, W = int(height), int(width)
     tri = np.concatenate(tris) if tris else np.zeros((0, 3, 3))
-    zbuf, fbuf = rasterize_triangles(tri, K, W, H, near=near)
+    zbuf, fbuf = rasterize_triangles(tri, K, W, H, near=near, cull_back=cull_back)
     mask = fbuf >= 0
     color = np.empty((H, W, 3), np.uint8)
     color[:] = np.asarray(background, np.uint8)
@@ -278,6 +288,7 @@ def render(
     background: Sequence[int] = (0, 0, 0),
     ambient: float = 0.35,
     near: float = 1e-3,
+    cull_back: bool = False,
 ) -> RenderResult:
     """Render one mesh at pose ``T_C_M`` to colour, depth and mask.
 
@@ -293,6 +304,8 @@ def render(
         Output size, pixels.
     colors : (3,) or (M, 3) uint8, optional
         One colour for the whole mesh or one per face; default the mesh's face colours or grey.
+    cull_back : bool
+        Skip back faces: about twice as fast for closed, consistently wound meshes.
 
     Returns
     -------
@@ -302,7 +315,14 @@ def render(
         mesh = Mesh(mesh.vertices, mesh.faces, np.asarray(colors, np.uint8))
         colors = None
     return render_scene(
-        [(mesh, T_C_M, colors)], K, width, height, background=background, ambient=ambient, near=near
+        [(mesh, T_C_M, colors)],
+        K,
+        width,
+        height,
+        background=background,
+        ambient=ambient,
+        near=near,
+        cull_back=cull_back,
     )
 
 
