@@ -11,6 +11,7 @@ Protocol (documented in docs/compounding.md):
    its neighbourhood of the smoothed compounded volume (Gaussian, ``sigma_vox``): the polarity (darker or
    brighter than the tissue around it; lesions may be either) and the threshold (halfway between the
    median intensity inside the structure and in the tissue ring around it) come from the voxels there.
+   Only components the reconstruction covers for at least ``min_covered`` (90 %) of their voxels count.
 3. The truth component is matched with the thresholded connected component overlapping it most.
 4. Per matched structure: Dice, Hausdorff distance (max and 95th percentile of the symmetric surface
    distances), average symmetric surface distance, and the size error along the truth component's principal
@@ -144,6 +145,8 @@ def segment_component(
     covered: np.ndarray,
     margin_vox: int = 6,
     method: str = "midpoint",
+    tissue_level: float | None = None,
+    edge_vox: int = 0,
 ) -> np.ndarray:
     """Segment one structure near its truth component (module docstring, step 2).
 
@@ -158,10 +161,15 @@ def segment_component(
     inside = truth_comp & covered
     if not ring.any() or not inside.any():
         return np.zeros_like(truth_comp)
-    m_in, m_ring = float(np.median(smooth[inside])), float(np.median(smooth[ring]))
+    m_in = float(np.median(smooth[inside]))
+    m_ring = float(np.median(smooth[ring])) if tissue_level is None else tissue_level
     thr = 0.5 * (m_in + m_ring) if method == "midpoint" else otsu_threshold(smooth[near & (inside | ring)])
     darker = m_in < m_ring
-    seg = ((smooth < thr) if darker else (smooth > thr)) & near
+    # Keep off the edge of the reconstruction (the dark bottom of the frames, the sweep's ends).
+    interior = (
+        ndimage.binary_erosion(covered, structure=_CONN, iterations=edge_vox) if edge_vox > 0 else covered
+    )
+    seg = ((smooth < thr) if darker else (smooth > thr)) & near & interior
     lab, _ = ndimage.label(seg, structure=_CONN)
     hit = lab[truth_comp & seg]
     if hit.size == 0:
@@ -177,6 +185,7 @@ def evaluate(
     sigma_vox: float = 2.0,
     min_voxels: int = 20,
     close_vox: int = 1,
+    min_covered: float = 0.9,
 ) -> list[StructureMetrics]:
     """Per-structure metrics of ``volume`` against labels already on its grid (:func:`resample_labels`)."""
     values = np.asarray(volume.data)
@@ -192,17 +201,23 @@ def evaluate(
     spacing_mm = np.asarray(volume.spacing, float) * 1e3
     smooth = ndimage.gaussian_filter(values.astype(np.float64), sigma_vox)
     tissue = (truth_labels == TISSUE) & covered
+    # The tissue level is the median over all covered tissue: a local ring would include the acoustic
+    # shadow behind a lesion and let the segmentation leak into it.
+    tissue_level = float(np.median(smooth[tissue])) if tissue.any() else None
     out: list[StructureMetrics] = []
     for cls, name in STRUCTURES.items():
         truth_cls = (truth_labels == cls) & covered
         if truth_cls.sum() < min_voxels:
             continue
-        tl, nt = ndimage.label(truth_cls, structure=_CONN)
+        # Components of the whole structure; only those the sweep covers (almost) entirely are evaluated,
+        # a structure cut by the edge of the scanned region has no reconstructable boundary there.
+        tl, nt = ndimage.label(truth_labels == cls, structure=_CONN)
         for comp in range(1, nt + 1):
-            t = tl == comp
-            if t.sum() < min_voxels:
+            whole = tl == comp
+            t = whole & covered
+            if t.sum() < min_voxels or t.sum() < min_covered * whole.sum():
                 continue
-            p = segment_component(smooth, t, tissue, covered)
+            p = segment_component(smooth, t, tissue, covered, tissue_level=tissue_level)
             inter = np.count_nonzero(t & p)
             dice = 2.0 * inter / (np.count_nonzero(t) + np.count_nonzero(p))
             d = surface_distances(t, p, spacing_mm)

@@ -246,8 +246,8 @@ class VolumeSink(Stage):
         from mlrecon.io.volume_io import write_volume
 
         if self.last is None:
-            self.context.log(f"{self.name}: no volume arrived; nothing written")
+            self.context.log("no volume arrived; nothing written")
             return []
         write_volume(self.target, self.last)
-        self.context.log(f"{self.name}: wrote {self.target}")
+        self.context.log(f"wrote {self.target}")
         return []
