@@ -234,9 +234,8 @@ def test_back_face_culling_same_depth_on_closed_mesh() -> None:
     # A single triangle seen from behind disappears.
     tri = Mesh(np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], float), np.array([[0, 1, 2]]))
     T = make_T(np.eye(3), [0, 0, 0.5])
-    assert render(tri, T, K, 320, 240).mask.any()
-    front = render(tri, T, K, 320, 240, cull_back=True).mask.any()
-    back = render(
-        tri.transformed(make_T(so3_exp(np.array([np.pi, 0, 0])), [0, 0, 0])), T, K, 320, 240, cull_back=True
-    ).mask.any()
+    assert render(tri, T, K, 640, 480).mask.any()
+    front = render(tri, T, K, 640, 480, cull_back=True).mask.any()
+    flipped = Mesh(tri.vertices, tri.faces[:, ::-1])
+    back = render(flipped, T, K, 640, 480, cull_back=True).mask.any()
     assert front != back
