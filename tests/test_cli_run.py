@@ -119,6 +119,7 @@ def test_sink_paths_outside_allowed_folders_are_refused(
     assert not outside.exists()
     g = write(tmp_path, sink.format("out/sink.mcap"))
     assert main(["run", str(g), "--input", str(rec), "--no-output"]) == 0
+    assert f"stage 's' wrote {tmp_path / 'out' / 'sink.mcap'}" in capsys.readouterr().out
     assert set(digests(tmp_path / "out" / "sink.mcap")) == {"/x", "/img"}
     # --allow-write opens another folder
     g = write(tmp_path, sink.format(str(outside)))

@@ -247,6 +247,7 @@ def run(args: argparse.Namespace) -> int:
         "error": str(result.error) if result.error else None,
         "warnings": result.warnings,
         "warning_count": result.warning_count,
+        "files": result.files,
         "exit_code": code,
     }
     if args.json:
@@ -266,4 +267,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"mlrecon: recorded to {output}")
         if args.rrd is not None:
             print(f"mlrecon: Rerun log in {args.rrd}")
+        for stage, files in result.files.items():
+            for f in files:
+                print(f"mlrecon: stage {stage!r} wrote {f}")
     return code

@@ -285,6 +285,8 @@ class RunResult:
     error: StageFailed | None = None
     warnings: list[str] = dataclasses.field(default_factory=list)
     warning_count: int = 0
+    files: dict[str, list[str]] = dataclasses.field(default_factory=dict)
+    """Files written by sink stages, by stage name."""
 
 
 class Scheduler:
@@ -451,7 +453,19 @@ class Scheduler:
             error,
             list(self.warnings),
             self.warning_count,
+            self._files(),
         )
+
+    def _files(self) -> dict[str, list[str]]:
+        out: dict[str, list[str]] = {}
+        for r in self.runners:
+            try:
+                files = [str(f) for f in r.stage.written_files()]
+            except Exception:  # noqa: BLE001 - a summary must not fail the run
+                files = []
+            if files:
+                out[r.name] = files
+        return out
 
     def _recording(self) -> Iterator[tuple[str, str, int, bytes]]:
         if self.input_path is None or not self.graph.from_recording:

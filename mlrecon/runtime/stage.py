@@ -264,6 +264,10 @@ class Stage:
         """Called once at end of stream; return the messages still owed."""
         return ()
 
+    def written_files(self) -> list[Path]:
+        """Files this stage wrote (sinks), for the run's summary of where its outputs are."""
+        return []
+
     def close(self) -> None:
         """Release what :meth:`setup` acquired (a sink's open file). The runtime calls it once at the very
         end, also after a failure or an interrupt, and when ``on_error: restart`` replaces the instance."""

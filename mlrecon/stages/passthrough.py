@@ -157,6 +157,10 @@ class McapSink(Stage):
         self._rec.close()
         return ()
 
+    def written_files(self) -> list[Path]:
+        path = getattr(self, "path", None)
+        return [path] if path is not None else []
+
     def close(self) -> None:
         rec = getattr(self, "_rec", None)
         if rec is not None:
