@@ -178,8 +178,8 @@ def test_corrupt_chunk_is_skipped_and_counted(tmp_path: Path, with_summary: bool
         msgs = list(mcap_io.read(src))
     assert len(msgs) == 800 - count
     assert src.report.bad_chunks == 1
-    if with_summary:
-        assert src.report.skipped_messages == count  # counted from the message indexes
+    # counted from the message indexes (the summary's, or those the recovery scan found after each chunk)
+    assert src.report.skipped_messages == count
     info = summarize(bad)
     assert info["damage"]["bad_chunks"] == 1 and info["summary"] is with_summary
     assert sum(c["count"] for c in info["channels"].values()) == 800 - count

@@ -553,7 +553,7 @@ def read_raw(
 def warn_skipped(src: McapSource) -> None:
     """After a full pass over an indexed file: one closing warning with the totals of what was skipped."""
     r = src.report
-    if r.summary and (r.bad_chunks or r.skipped_records or r.suppressed_warnings):
+    if (r.bad_chunks, r.skipped_records) != src.damage_at_open or r.suppressed_warnings:
         lost = "an unknown number of" if r.skipped_messages < 0 else str(r.skipped_messages)
         r.warn(
             f"{src.path}: {r.bad_chunks} damaged chunks ({lost} messages) and {r.skipped_records} "

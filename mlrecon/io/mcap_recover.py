@@ -341,6 +341,8 @@ class McapSource:
             self._read_header(f)
             if not self._open_indexed(f):
                 self._open_by_scan(f)
+        #: (bad chunks, skipped records) known after opening; more found while reading get a closing total
+        self.damage_at_open = (self.report.bad_chunks, self.report.skipped_records)
 
     # -----------------------------------------------------------------------------------------------------
     @property
@@ -459,6 +461,10 @@ class McapSource:
         run: ChunkRef | None = None  # current run of top-level messages
         good_messages = 0
         end_of_data = False
+        # Our own recorder writes schemas and channels outside chunks and message indexes after each chunk,
+        # so its chunks are indexed from their headers here and decompressed only once, when read.
+        fast = self.library == "mlrecon"
+        index_target: ChunkRef | None = None
         while pos < self.size:
             rec = self._record_at(f, pos)
             if rec is None:
@@ -486,10 +492,17 @@ class McapSource:
                     )
                     pos = nxt
                     continue
+            target, index_target = index_target, None
             if op == OP_CHUNK:
-                good = self._scan_chunk(f, pos, length)
-                if good >= 0:
-                    good_messages += good
+                if fast:
+                    index_target = self._index_chunk(f, pos, length)
+                else:
+                    good = self._scan_chunk(f, pos, length)
+                    if good >= 0:
+                        good_messages += good
+            elif op == OP_MESSAGE_INDEX and target is not None:
+                self._attach_message_index(f, pos, length, target)
+                index_target = target
             elif op in (OP_SCHEMA, OP_CHANNEL, OP_METADATA):
                 self._scan_small_record(f, pos, op, length)
             elif op == OP_MESSAGE:
@@ -520,6 +533,8 @@ class McapSource:
             pos += 9 + length
         if run is not None:
             self.chunks.append(run)
+        if fast:
+            good_messages += self._count_fast_indexed(f)
         for i, ch in enumerate(self.chunks):
             ch.order = i
         where = "the tail" if not end_of_data else "the summary"
@@ -606,6 +621,52 @@ class McapSource:
         cid, _, t, _ = _MSG_HEAD.unpack(f.read(_MSG_HEAD.size))
         return int(t)
 
+    def _index_chunk(self, f: IO[bytes], pos: int, length: int) -> ChunkRef | None:
+        """Index one chunk from its header only (checked on reading); None if the header is bad."""
+        self.report.chunks += 1
+        try:
+            t0, t1, *_ = self._chunk_header(f, pos, length)
+        except Corrupt as e:
+            self.report.bad_chunks += 1
+            self.report.skipped_messages = -1
+            self.report.warn(f"{self.path}: chunk at offset {pos} skipped ({e})", detail=True)
+            return None
+        ref = ChunkRef(len(self.chunks), pos, 9 + length, t0, t1, True, message_index_offsets={})
+        self.chunks.append(ref)
+        return ref
+
+    def _attach_message_index(self, f: IO[bytes], pos: int, length: int, ref: ChunkRef) -> None:
+        """Record a message index that follows ``ref``'s chunk: its channel and message count."""
+        if length < 6:
+            return
+        f.seek(pos + 9)
+        cid, nbytes = struct.unpack("<HI", f.read(6))
+        if nbytes % 16 or 6 + nbytes != length or ref.message_index_offsets is None:
+            return
+        ref.message_index_offsets[cid] = pos
+        ref.messages = max(ref.messages, 0) + nbytes // 16
+        ref.channel_ids = frozenset(ref.message_index_offsets)
+
+    def _count_fast_indexed(self, f: IO[bytes]) -> int:
+        """Messages of the chunks indexed from headers; chunks without message indexes are opened."""
+        total = 0
+        keep: list[ChunkRef] = []
+        for ref in self.chunks:
+            if ref.chunked and ref.messages < 0:
+                try:
+                    _, _, records = self._load_chunk(f, ref.offset, ref.length - 9)
+                    ref.messages = sum(1 for op, _ in _iter_records(records) if op == OP_MESSAGE)
+                except Corrupt as e:
+                    self.report.bad_chunks += 1
+                    self.report.skipped_messages = -1
+                    self.report.warn(f"{self.path}: chunk at offset {ref.offset} skipped ({e})", detail=True)
+                    continue
+            if ref.chunked:
+                total += max(ref.messages, 0)  # top-level message runs were counted by the scan
+            keep.append(ref)
+        self.chunks = keep
+        return total
+
     def _scan_chunk(self, f: IO[bytes], pos: int, length: int) -> int:
         """Verify one chunk during a scan; index it. Returns its message count, or -1 if it is bad."""
         self.report.chunks += 1
@@ -634,8 +695,11 @@ class McapSource:
     # -----------------------------------------------------------------------------------------------------
     # Reading chunks
     # -----------------------------------------------------------------------------------------------------
-    def _load_chunk(self, f: IO[bytes], pos: int, length: int) -> tuple[int, int, bytes]:
-        """Read, decompress and CRC-check the chunk record at ``pos``: (start_ns, end_ns, records bytes)."""
+    def _chunk_header(self, f: IO[bytes], pos: int, length: int) -> tuple[int, int, int, int, str, int, int]:
+        """Check the chunk record header at ``pos`` without reading its data.
+
+        Returns (start_ns, end_ns, uncompressed size, CRC, compression, data offset, data length).
+        """
         if pos + 9 + length > self.size or length < _CHUNK_FIXED.size + 12:
             raise Corrupt("chunk record runs past the end of the file")
         f.seek(pos)
@@ -649,9 +713,18 @@ class McapSource:
         n = c.u64()
         if c.pos + n != length:
             raise Corrupt("chunk records do not fill the chunk record")
-        if n > self.max_chunk_bytes:
-            raise Corrupt(f"chunk holds {n} compressed bytes, over the {self.max_chunk_bytes}-byte limit")
-        f.seek(pos + 9 + c.pos)
+        if n > self.max_chunk_bytes or usize > self.max_chunk_bytes:
+            raise Corrupt(f"chunk declares more than the {self.max_chunk_bytes}-byte limit")
+        if comp not in _COMPRESSIONS:
+            raise Corrupt(f"unknown chunk compression {comp!r}")
+        if t0 > t1:
+            raise Corrupt("chunk ends before it starts")
+        return t0, t1, usize, crc, comp, pos + 9 + c.pos, n
+
+    def _load_chunk(self, f: IO[bytes], pos: int, length: int) -> tuple[int, int, bytes]:
+        """Read, decompress and integrity-check the chunk record at ``pos``: (start_ns, end_ns, records)."""
+        t0, t1, usize, crc, comp, at, n = self._chunk_header(f, pos, length)
+        f.seek(at)
         data = f.read(n)
         records = _decompress(comp, data, usize, self.max_chunk_bytes)
         if self.validate_crcs and crc and not _frame_checksummed(comp, data) and zlib.crc32(records) != crc:
