@@ -6,9 +6,12 @@
   are read on demand through the chunk indexes.
 * **recovered**: there is no readable summary (the writer was killed, the file was truncated, the summary is
   corrupt). The data section is scanned once from the start, record by record: every complete chunk is
-  checked (bounds, decompression, CRC) and indexed, schemas/channels/metadata are collected, and the scan
-  stops at the first incomplete record (the lost tail). A mangled record in the middle is skipped by
-  searching forward for the next well-formed chunk.
+  indexed, schemas/channels/metadata are collected, and the scan stops at the first incomplete record (the
+  lost tail). A mangled record in the middle is skipped by searching forward for the next well-formed
+  chunk. Files from other writers (which may declare channels inside chunks) have each chunk decompressed
+  and checked during the scan; files of our own :class:`~mlrecon.io.mcap_io.Recorder` (channels outside
+  chunks, message indexes after each chunk) are indexed from the chunk headers and message indexes, and
+  each chunk is checked when it is read.
 
 Either way :meth:`McapSource.messages` merges the chunks in log-time order (stable: ties keep file order)
 holding only chunks whose time ranges overlap in memory, so memory stays flat over any file length.
