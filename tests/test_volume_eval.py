@@ -64,3 +64,12 @@ def test_resample_labels_through_pose() -> None:
     target = Volume(np.zeros((5, 5, 5), np.uint8), np.full(3, 0.001), p_cam - 0.002)
     out = resample_labels(labels, target, T)
     assert out[2, 2, 2] == 2 and out.sum() == 2
+
+
+def test_reference_mode_compares_two_reconstructions() -> None:
+    vol, labels = _phantom()
+    same = {s.name: s for s in evaluate(vol, labels, reference=vol.data, sigma_vox=1.0)}
+    assert same["lesion"].dice == 1.0 and same["lesion"].asd_mm == 0.0
+    shifted, _ = _phantom(shift_vox=3.0)
+    m = {s.name: s for s in evaluate(shifted, labels, reference=vol.data, sigma_vox=1.0)}
+    assert m["lesion"].dice < 0.9 and m["lesion"].hausdorff_mm >= 1.4

@@ -27,6 +27,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="labels are already in the volume's frame (no phantom pose needed)",
     )
+    p.add_argument(
+        "--reference",
+        default=None,
+        help="volume compounded with true poses: compare segmentations with it instead of the labels",
+    )
     p.add_argument("--sigma", type=float, default=2.0, help="smoothing before segmentation, voxels")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
@@ -65,7 +70,17 @@ def run(args: argparse.Namespace) -> int:
         rec = Path(args.recording) if args.recording else lp.with_name(lp.name.split(".labels")[0] + ".mcap")
         T = phantom_pose(rec)
     truth = resample_labels(labels, vol, T)
-    metrics = evaluate(vol, truth, coverage=coverage, sigma_vox=args.sigma)
+    ref = ref_cov = None
+    if args.reference:
+        from mlrecon.eval.volume import resample_volume
+
+        rv = read_volume(args.reference)
+        ref = resample_volume(rv, vol)
+        rc_p = coverage_path(args.reference)
+        ref_cov = resample_volume(read_volume(rc_p), vol) if rc_p.is_file() else None
+    metrics = evaluate(
+        vol, truth, coverage=coverage, reference=ref, reference_coverage=ref_cov, sigma_vox=args.sigma
+    )
     if not metrics:
         raise UserError(
             f"{args.volume}: no truth structure (lesion, vessel) lies inside the reconstructed "

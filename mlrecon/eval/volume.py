@@ -59,23 +59,11 @@ def resample_labels(labels: Volume, target: Volume, T_target_labels: np.ndarray)
     ndarray
         (Z, Y, X) uint8 labels on the target grid (0 outside the label volume).
     """
-    nz, ny, nx = target.data.shape
-    M = np.linalg.inv(voxel_to_world(labels)) @ np.linalg.inv(T_target_labels) @ voxel_to_world(target)
-    out = np.zeros((nz, ny, nx), np.uint8)
-    lz, ly, lx = labels.data.shape
-    xs = np.arange(nx, dtype=float)
-    for z in range(nz):
-        yy, xx = np.meshgrid(np.arange(ny, dtype=float), xs, indexing="ij")
-        p = (
-            M[:3, 0, None, None] * xx
-            + M[:3, 1, None, None] * yy
-            + M[:3, 2, None, None] * z
-            + M[:3, 3, None, None]
-        )
-        q = np.floor(p + 0.5).astype(np.int64)
-        ok = (q[0] >= 0) & (q[0] < lx) & (q[1] >= 0) & (q[1] < ly) & (q[2] >= 0) & (q[2] < lz)
-        out[z][ok] = labels.data[q[2][ok], q[1][ok], q[0][ok]]
-    return out
+    return resample_volume(
+        Volume(np.asarray(labels.data, np.uint8), labels.spacing, labels.origin, labels.direction),
+        target,
+        T_target_labels,
+    )
 
 
 def otsu_threshold(values: np.ndarray) -> float:
@@ -177,38 +165,113 @@ def segment_component(
     return lab == np.bincount(hit).argmax()
 
 
+def compare_masks(
+    name: str, comp: int, est: np.ndarray, ref: np.ndarray, spacing_mm: np.ndarray
+) -> StructureMetrics:
+    """Metrics of mask ``est`` against mask ``ref`` (same grid; ``spacing_mm`` (3,) along x, y, z)."""
+    inter = np.count_nonzero(est & ref)
+    dice = 2.0 * inter / float(max(1, int(np.count_nonzero(est)) + int(np.count_nonzero(ref))))
+    d = surface_distances(ref, est, spacing_mm)
+    z, y, x = np.nonzero(ref)
+    pts = np.stack([x, y, z], axis=1) * spacing_mm[None, :]
+    _, vecs = np.linalg.eigh(np.cov(pts.T))
+    axes = vecs.T[::-1]  # major axis first
+    st = principal_extents(ref, axes, spacing_mm)
+    se = principal_extents(est, axes, spacing_mm) - st if est.any() else -st
+    return StructureMetrics(
+        name=name,
+        component=comp,
+        dice=float(dice),
+        hausdorff_mm=float(np.max(d)),
+        hausdorff95_mm=float(np.percentile(d, 95)),
+        asd_mm=float(np.mean(d)),
+        size_true_mm=[float(v) for v in st],
+        size_error_mm=[float(v) for v in se],
+        voxels_true=int(ref.sum()),
+        voxels_est=int(est.sum()),
+    )
+
+
+def resample_volume(src: Volume, target: Volume, T_target_src: np.ndarray | None = None) -> np.ndarray:
+    """Nearest-neighbour resampling of ``src``'s data onto ``target``'s grid (0 outside), src dtype."""
+    T = np.eye(4) if T_target_src is None else T_target_src
+    nz, ny, nx = target.data.shape
+    M = np.linalg.inv(voxel_to_world(src)) @ np.linalg.inv(T) @ voxel_to_world(target)
+    out = np.zeros((nz, ny, nx), src.data.dtype)
+    lz, ly, lx = src.data.shape
+    yy, xx = np.meshgrid(np.arange(ny, dtype=float), np.arange(nx, dtype=float), indexing="ij")
+    for z in range(nz):
+        p = (
+            M[:3, 0, None, None] * xx
+            + M[:3, 1, None, None] * yy
+            + M[:3, 2, None, None] * z
+            + M[:3, 3, None, None]
+        )
+        q = np.floor(p + 0.5).astype(np.int64)
+        ok = (q[0] >= 0) & (q[0] < lx) & (q[1] >= 0) & (q[1] < ly) & (q[2] >= 0) & (q[2] < lz)
+        out[z][ok] = src.data[q[2][ok], q[1][ok], q[0][ok]]
+    return out
+
+
+class _Prepared:
+    """A volume's covered region, smoothed values and tissue level (module docstring, steps 1-2)."""
+
+    def __init__(
+        self,
+        values: np.ndarray,
+        coverage: np.ndarray | None,
+        truth: np.ndarray,
+        sigma_vox: float,
+        close_vox: int,
+    ) -> None:
+        covered = values > 0
+        if coverage is not None:
+            covered |= coverage > 0
+        self.covered = ndimage.binary_closing(covered, structure=_CONN, iterations=close_vox) | covered
+        self.smooth = ndimage.gaussian_filter(values.astype(np.float64), sigma_vox)
+        self.tissue = (truth == TISSUE) & self.covered
+        # The tissue level is the median over all covered tissue: a local ring would include the acoustic
+        # shadow behind a lesion and let the segmentation leak into it.
+        self.level = float(np.median(self.smooth[self.tissue])) if self.tissue.any() else None
+
+    def segment(self, t: np.ndarray) -> np.ndarray:
+        return segment_component(self.smooth, t, self.tissue, self.covered, tissue_level=self.level)
+
+
 def evaluate(
     volume: Volume,
     truth_labels: np.ndarray,
     *,
     coverage: np.ndarray | None = None,
+    reference: np.ndarray | None = None,
+    reference_coverage: np.ndarray | None = None,
     sigma_vox: float = 2.0,
     min_voxels: int = 20,
     close_vox: int = 1,
     min_covered: float = 0.9,
 ) -> list[StructureMetrics]:
-    """Per-structure metrics of ``volume`` against labels already on its grid (:func:`resample_labels`)."""
+    """Per-structure metrics of ``volume`` against labels already on its grid (:func:`resample_labels`).
+
+    With ``reference`` (a volume compounded with true poses, resampled onto this grid with
+    :func:`resample_volume`), each structure's segmentation is compared with the reference's segmentation of
+    the same structure instead of with the truth labels (the paper's estimated-vs-true-pose protocol); a
+    structure then counts only where both volumes cover it.
+    """
     values = np.asarray(volume.data)
     if truth_labels.shape != values.shape:
         raise UserError(
             f"truth labels of shape {truth_labels.shape} do not match the volume's {values.shape}"
         )
-    # Hit voxels, and voxels that hole filling gave a value (frames sweep farther apart than a voxel).
-    covered = values > 0
-    if coverage is not None:
-        covered |= coverage > 0
-    covered = ndimage.binary_closing(covered, structure=_CONN, iterations=close_vox) | covered
     spacing_mm = np.asarray(volume.spacing, float) * 1e3
-    smooth = ndimage.gaussian_filter(values.astype(np.float64), sigma_vox)
-    tissue = (truth_labels == TISSUE) & covered
-    # The tissue level is the median over all covered tissue: a local ring would include the acoustic
-    # shadow behind a lesion and let the segmentation leak into it.
-    tissue_level = float(np.median(smooth[tissue])) if tissue.any() else None
+    est = _Prepared(values, coverage, truth_labels, sigma_vox, close_vox)
+    ref = (
+        None
+        if reference is None
+        else _Prepared(np.asarray(reference), reference_coverage, truth_labels, sigma_vox, close_vox)
+    )
+    covered = est.covered if ref is None else est.covered & ref.covered
     out: list[StructureMetrics] = []
     for cls, name in STRUCTURES.items():
-        truth_cls = (truth_labels == cls) & covered
-        if truth_cls.sum() < min_voxels:
-            continue
         # Components of the whole structure; only those the sweep covers (almost) entirely are evaluated,
         # a structure cut by the edge of the scanned region has no reconstructable boundary there.
         tl, nt = ndimage.label(truth_labels == cls, structure=_CONN)
@@ -217,28 +280,9 @@ def evaluate(
             t = whole & covered
             if t.sum() < min_voxels or t.sum() < min_covered * whole.sum():
                 continue
-            p = segment_component(smooth, t, tissue, covered, tissue_level=tissue_level)
-            inter = np.count_nonzero(t & p)
-            dice = 2.0 * inter / (np.count_nonzero(t) + np.count_nonzero(p))
-            d = surface_distances(t, p, spacing_mm)
-            z, y, x = np.nonzero(t)
-            pts = np.stack([x, y, z], axis=1) * spacing_mm[None, :]
-            _, vecs = np.linalg.eigh(np.cov(pts.T))
-            axes = vecs.T[::-1]  # major axis first
-            st = principal_extents(t, axes, spacing_mm)
-            se = principal_extents(p, axes, spacing_mm) - st if p.any() else -st
-            out.append(
-                StructureMetrics(
-                    name=name,
-                    component=comp,
-                    dice=float(dice),
-                    hausdorff_mm=float(np.max(d)),
-                    hausdorff95_mm=float(np.percentile(d, 95)),
-                    asd_mm=float(np.mean(d)),
-                    size_true_mm=[float(v) for v in st],
-                    size_error_mm=[float(v) for v in se],
-                    voxels_true=int(t.sum()),
-                    voxels_est=int(p.sum()),
-                )
-            )
+            p = est.segment(t)
+            target = t if ref is None else ref.segment(t)
+            if not target.any():
+                continue
+            out.append(compare_masks(name, comp, p, target, spacing_mm))
     return out
