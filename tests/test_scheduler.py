@@ -336,3 +336,43 @@ def test_opaque_stages_skip_decoding(tmp_path: Path, monkeypatch: pytest.MonkeyP
     text = chain + "  - {name: log, uses: t.log, inputs: {a: /y}, outputs: {out: /z}}\n"
     run(graph(tmp_path, text, rec), rec)
     assert len(calls) == 6 and [v for *_, v in Log.seen] == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+
+
+def test_foreign_channels_pass_through_or_are_left_out_with_a_warning(tmp_path: Path) -> None:
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+    from mcap.writer import Writer
+
+    from mlrecon.io.mcap_io import file_descriptor_set
+
+    rec = tmp_path / "foreign.mcap"
+    with open(rec, "wb") as f:
+        w = Writer(f)
+        w.start()
+        log_schema = w.register_schema("foxglove.Log", "protobuf", file_descriptor_set(Log))
+        log_ch = w.register_channel("/log", "protobuf", log_schema)
+        json_ch = w.register_channel("/json", "json", 0)
+        x_schema = w.register_schema("mlrecon.Scalar", "protobuf", file_descriptor_set(type(_scalar_pb())))
+        x_ch = w.register_channel("/x", "protobuf", x_schema)
+        for i in range(3):
+            w.add_message(log_ch, i, Log(message=f"hello {i}").SerializeToString(), i)
+            w.add_message(json_ch, i, b'{"a": 1}', i)
+            w.add_message(x_ch, i, _scalar_pb(float(i)).SerializeToString(), i)
+        w.finish()
+    g = graph(
+        tmp_path,
+        "stages:\n  - {name: p, uses: util.passthrough, inputs: {in: /x}, outputs: {out: /y}}\n",
+        rec,
+    )
+    res = run(g, rec, tmp_path / "o.mcap")
+    assert res.error is None
+    got = digests(tmp_path / "o.mcap")
+    assert set(got) == {"/log", "/x", "/y"} and got["/log"] == digests(rec)["/log"]
+    assert any("/json" in w and "not copied" in w for w in res.warnings)
+    schemas = {topic: s for topic, s, _t, _d in read_raw(tmp_path / "o.mcap")}
+    assert schemas["/log"] == "foxglove.Log"
+
+
+def _scalar_pb(value: float = 0.0) -> Any:
+    from mlrecon.runtime.messages import PbScalar
+
+    return PbScalar(value=value)

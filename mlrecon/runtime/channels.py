@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from mlrecon.errors import UserError
@@ -28,3 +29,50 @@ def recording_channels(path: str | Path) -> dict[str, str]:
         raise
     except (ValueError, EOFError, OSError) as e:
         raise UserError(f"{p}: not a readable MCAP recording ({type(e).__name__}: {e})") from None
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordedChannel:
+    """A recording's channel as pass-through needs it: names, encodings and the schema's bytes."""
+
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    message_encoding: str
+    schema_data: bytes | None
+
+
+def recorded_channels(path: str | Path) -> dict[str, RecordedChannel]:
+    """Every channel of a recording with its encodings and, where the summary has it, its schema data.
+
+    Raises
+    ------
+    UserError
+        If the file is missing or is not a readable MCAP file.
+    """
+    from mcap.reader import make_reader
+
+    from mlrecon.io.mcap_io import open_recording
+
+    p = Path(path)
+    try:
+        src = open_recording(p)
+        infos = list(src.channels.values())
+    except UserError:
+        raise
+    except (ValueError, EOFError, OSError) as e:
+        raise UserError(f"{p}: not a readable MCAP recording ({type(e).__name__}: {e})") from None
+    data: dict[str, bytes] = {}
+    try:
+        with open(p, "rb") as f:
+            summary = make_reader(f).get_summary()
+        if summary is not None:
+            data = {s.name: s.data for s in summary.schemas.values()}
+    except Exception:  # noqa: BLE001 - a damaged summary only costs the foreign schemas' bytes
+        data = {}
+    return {
+        ch.topic: RecordedChannel(
+            ch.topic, ch.schema_name, ch.schema_encoding, ch.message_encoding, data.get(ch.schema_name)
+        )
+        for ch in infos
+    }

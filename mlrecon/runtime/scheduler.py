@@ -359,6 +359,7 @@ class Scheduler:
         }
         self._last_t: int | None = None
         self._first_t: int | None = None
+        self._topics: list[str] = []
         self._count = 0
 
     # -- shared pieces ----------------------------------------------------------------------------------
@@ -415,7 +416,12 @@ class Scheduler:
                 rec.write(channel, t, payload)
         if self.sink is not None:
             if (payload is None or type(payload) is Encoded) and raw is not None:
-                payload = messages.decode(raw[0], raw[1])
+                if raw[0] not in messages.BY_SCHEMA:
+                    return  # a foreign channel copied through: the viewer gets what mlrecon can decode
+                try:
+                    payload = messages.decode(raw[0], raw[1])
+                except messages.DecodeError:
+                    return
             self.sink.log(channel, t, payload)
 
     def _prepare(
@@ -467,18 +473,51 @@ class Scheduler:
                 out[r.name] = files
         return out
 
-    def _recording(self) -> Iterator[tuple[str, str, int, bytes]]:
+    def _recorded_topics(self) -> list[str]:
+        """The recording's channels to read: those stages read, plus pass-through channels the output can
+        carry. A channel of a schema mlrecon does not know is copied with the recording's own schema bytes
+        when they are protobuf; anything else is left out with a warning."""
         if self.input_path is None or not self.graph.from_recording:
+            return []
+        from mlrecon.runtime.channels import recorded_channels
+
+        info = recorded_channels(self.input_path)
+        keep: list[str] = []
+        for topic in sorted(self.graph.from_recording):
+            ch = info.get(topic)
+            if ch is None:
+                continue
+            if topic in self._subs or ch.schema_name in messages.BY_SCHEMA:
+                keep.append(topic)
+                continue
+            if self.recorder is None:
+                continue  # nobody reads it and nothing records it
+            register = getattr(self.recorder, "channel_id", None)
+            if ch.message_encoding == "protobuf" and ch.schema_encoding == "protobuf" and ch.schema_data:
+                if register is not None:
+                    register(topic, ch.schema_name, ch.schema_data)
+                keep.append(topic)
+            else:
+                self.warn(
+                    f"recorded channel {topic} ({ch.message_encoding or 'no'} messages, schema "
+                    f"{ch.schema_name or 'none'!r}) is not copied to the output: only protobuf channels with "
+                    "their schema can be"
+                )
+        return keep
+
+    def _recording(self) -> Iterator[tuple[str, str, int, bytes]]:
+        if self.input_path is None or not self._topics:
             return iter(())
         from mlrecon.io.mcap_io import read_raw
 
-        return read_raw(self.input_path, topics=sorted(self.graph.from_recording))
+        return read_raw(self.input_path, topics=self._topics)
 
     def run(self) -> RunResult:
         """Run to the end of the input (or until stopped); always closes every stage."""
         t0 = time.perf_counter()
         error: StageFailed | None = None
         try:
+            self._topics = self._recorded_topics()
             self._create_runners()
             if self.mode == "replay":
                 self._replay()
@@ -738,7 +777,7 @@ class _LiveEngine:
         self.last_seen[producer] = now
 
     def produce_recording(self) -> None:
-        if self.s.input_path is None or not self.s.graph.from_recording:
+        if self.s.input_path is None or not self.s._topics:
             return
         name = "the input recording"
         self._seen(name)
