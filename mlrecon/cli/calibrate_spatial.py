@@ -141,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
                 "calibration": str(Path(args.calibration)),
                 "validation": str(Path(args.validation)),
                 "plus_config": str(Path(args.plus_config)),
+                "plus_transform_element": result["plus_transform_element"],
             },
         )
         result["out"] = str(out)
