@@ -21,6 +21,7 @@ Protocol (documented in docs/compounding.md):
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -286,3 +287,34 @@ def evaluate(
                 continue
             out.append(compare_masks(name, comp, p, target, spacing_mm))
     return out
+
+
+def labels_path_for(recording: str | Path) -> Path:
+    """The simulator's truth label volume beside ``recording``: ``rec.mcap`` -> ``rec.labels.nrrd``."""
+    p = Path(recording)
+    return p.with_name(p.name.split(".")[0] + ".labels.nrrd")
+
+
+def evaluate_simulated(
+    volume: Volume, recording: str | Path, coverage: np.ndarray | None = None
+) -> list[StructureMetrics] | None:
+    """Metrics of ``volume`` (camera frame) against a simulated recording's truth, or None without truth.
+
+    Reads ``rec.labels.nrrd`` beside the recording and the first valid /truth/phantom_pose; returns None when
+    either is absent (a real recording), so ``mlrecon run`` can call it on any input.
+    """
+    from mlrecon.io.mcap_io import read
+    from mlrecon.io.volume_io import read_volume
+
+    lp = labels_path_for(recording)
+    if not lp.is_file():
+        return None
+    T = None
+    for _, _, msg in read(recording, ["/truth/phantom_pose"]):
+        if getattr(msg, "valid", False):
+            T = np.asarray(msg.T, float)
+            break
+    if T is None:
+        return None
+    truth = resample_labels(read_volume(lp), volume, T)
+    return evaluate(volume, truth, coverage=coverage)
