@@ -287,3 +287,14 @@ def test_fcal_2_0_against_plus_results(plus_dir: Path) -> None:
     assert len(plus_ok & ours) >= 0.95 * len(plus_ok)
     plus_val = {i for i, v in _plus_segmented(root, "ValidationData").items() if v is not None}
     assert len(plus_val & set(r["validation_segmented_frame_indices"])) >= 0.95 * len(plus_val)  # type: ignore[arg-type]
+
+
+def test_two_nwire_phantom_from_config() -> None:
+    """Nothing is specific to fCal 2.0: a 2-N-wire phantom 6 mm apart calibrates from its config too."""
+    layers = (8.0, 2.0)
+    cal, _, _, t_true = synthetic_sequence(14, 61, layers=layers)
+    val, _, _, _ = synthetic_sequence(5, 62, layers=layers)
+    cfg = parse_config(phantom_xml(phantom(layers), T_REF_PHANTOM, CLIP), name="two.xml")
+    r = calibrate_spatial(cfg, cal, val)
+    assert r["frames_segmented"] >= 12 and len(r["wire_names"]) == 6  # type: ignore[arg-type]
+    assert corner_distance_mm(np.array(r["image_to_probe"]), t_true).max() < 0.3
