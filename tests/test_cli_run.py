@@ -260,3 +260,20 @@ def test_unwritable_output(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert "adir" in err and "cannot" in err and "Traceback" not in err
     assert main(["run", str(write(tmp_path, PIPE)), "--input", str(rec), "--output", str(rec)]) == 2
     assert "is the input recording" in capsys.readouterr().err
+
+
+def test_truncated_input_replays_what_is_readable(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    full = make_recording(tmp_path / "full.mcap", n=250)
+    cut = tmp_path / "cut.mcap"
+    data = full.read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    out = tmp_path / "o.mcap"
+    assert main(["run", str(write(tmp_path, PIPE)), "--input", str(cut), "--output", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert err.count("mlrecon: warning: ") == 1 and "no readable summary" in err and "Traceback" not in err
+    with open(out, "rb") as f:
+        assert make_reader(f).get_summary() is not None
+    from mlrecon.io.mcap_io import read
+
+    ys = sum(1 for topic, _t, _p in read(out) if topic == "/y")
+    assert 0 < ys < 250

@@ -8,6 +8,7 @@ import json
 import signal
 import sys
 import time
+import warnings
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -136,7 +137,32 @@ def _stats_table(stats: list[dict[str, Any]]) -> str:
     return "\n".join(rows)
 
 
+def _show_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: Any = None,
+    line: str | None = None,
+) -> None:
+    """Library warnings (a damaged recording's skipped chunks...) as one ``mlrecon: warning:`` line, once
+    (the recording is opened more than once: to validate the graph, then to replay it)."""
+    text = str(message)
+    if text not in _SHOWN:
+        _SHOWN.add(text)
+        print(f"mlrecon: warning: {text}", file=sys.stderr)
+
+
+_SHOWN: set[str] = set()
+
+
 def run(args: argparse.Namespace) -> int:
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from mlrecon.runtime.channels import recording_channels
     from mlrecon.runtime.scheduler import Scheduler, SetupFailed, default_write_roots
     from mlrecon.runtime.validate import load
