@@ -156,7 +156,7 @@ class Cadence:
 class Runner:
     """One stage instance with its wiring, statistics, cadence state and error policy."""
 
-    def __init__(self, node: Node, graph: Graph, make_context: Callable[[Node], StageContext]) -> None:
+    def __init__(self, node: Node, make_context: Callable[[Node], StageContext]) -> None:
         self.node = node
         self.name = node.name
         self.stats = Stats(node.name)
@@ -399,7 +399,7 @@ class Scheduler:
     def _create_runners(self) -> None:
         self.runners = []
         for node in self.graph.nodes:
-            self.runners.append(Runner(node, self.graph, self._context))
+            self.runners.append(Runner(node, self._context))
 
     def _emit(self, channel: str, t: int, payload: Any, raw: tuple[str, bytes] | None) -> None:
         """Record and log one published message (not the delivery)."""
@@ -880,11 +880,6 @@ class _LiveEngine:
         await asyncio.wait([idle, end_wait], return_when=asyncio.FIRST_COMPLETED)
         if not idle.done():
             idle.cancel()
-
-
-def wall_ns() -> int:
-    """Wall-clock time in ns (for live sources' log times)."""
-    return time.time_ns()
 
 
 def default_write_roots(graph_dir: Path, cwd: Path | None = None) -> tuple[Path, ...]:
