@@ -21,9 +21,9 @@ sigma_z = 1.28 mm, in line with the Astra's specified +-1-3 mm at 1 m. The depth
 * outside the working range [0.3 m, 8 m].
 
 Colour: the render's flat shading times a per-frame exposure gain (1 +- 3 %, slow drift), plus per-pixel
-Gaussian read noise (0.8 DN) and shot noise (0.12 sqrt(DN); 1.6 DN in all at mid-grey: what is left after
-the camera's own denoising, and what keeps a 640x480 recording compressible), rounded to uint8. Depth and
-colour are registered (one K), as the Astra's depth-to-colour registration delivers.
+Gaussian luminance read noise (0.8 DN) and shot noise (0.12 sqrt(DN); 1.6 DN in all at mid-grey: what is
+left after the camera's own denoising, and what keeps a 640x480 recording compressible), rounded to uint8.
+Depth and colour are registered (one K), as the Astra's depth-to-colour registration delivers.
 """
 
 from __future__ import annotations
@@ -195,11 +195,16 @@ class ColorNoiseModel:
     gain_rms: float = 0.03
 
     def apply(self, color: np.ndarray, gain: float, rng: np.random.Generator) -> np.ndarray:
-        """(H, W, 3) uint8 clean colour, exposure ``gain`` -> (H, W, 3) uint8 noisy colour."""
-        lut = np.sqrt(self.read_dn**2 + self.shot**2 * np.arange(256) * gain).astype(np.float32)
+        """(H, W, 3) uint8 clean colour, exposure ``gain`` -> (H, W, 3) uint8 noisy colour.
+
+        The noise is luminance noise, shared by the three channels (a camera's ISP suppresses chroma noise
+        much more than luma noise); its std follows the pixel's mean level.
+        """
         c = color.astype(np.float32)
         c *= np.float32(gain)
-        c += rng.standard_normal(c.shape, dtype=np.float32) * lut[color]
+        level = color.mean(axis=2).astype(np.uint8)
+        lut = np.sqrt(self.read_dn**2 + self.shot**2 * np.arange(256) * gain).astype(np.float32)
+        c += (rng.standard_normal(level.shape, dtype=np.float32) * lut[level])[..., None]
         np.clip(c, 0, 255, out=c)
         return np.rint(c, out=c).astype(np.uint8)
 

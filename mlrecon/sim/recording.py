@@ -22,7 +22,9 @@ import dataclasses
 import hashlib
 import heapq
 import json
+from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -532,12 +534,49 @@ class Simulation:
         )
 
 
+class _Prefetch:
+    """Compute ``fn(0), fn(1), ...`` in order on one worker thread, up to ``lookahead`` ahead of the reader.
+
+    One worker per stream keeps each stream's random generators consumed in the same order as a plain
+    loop, so the output is identical; numpy, scipy and zstd release the GIL, so the camera stream, the
+    ultrasound stream and the writer overlap on a multi-core machine.
+    """
+
+    def __init__(self, fn: Any, n: int, lookahead: int = 4) -> None:
+        self._fn, self._n, self._look = fn, n, lookahead
+        self._pool = ThreadPoolExecutor(max_workers=1)
+        self._futures: deque[Future[Any]] = deque()
+        self._next = 0
+        self._fill()
+
+    def _fill(self) -> None:
+        while self._next < self._n and len(self._futures) < self._look:
+            self._futures.append(self._pool.submit(self._fn, self._next))
+            self._next += 1
+
+    def get(self) -> Any:
+        fut = self._futures.popleft()
+        self._fill()
+        return fut.result()
+
+    def close(self) -> None:
+        for f in self._futures:
+            f.cancel()
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _merge(
     a: list[tuple[int, int, int]], b: list[tuple[int, int, int]], fa: Any, fb: Any
 ) -> Iterator[tuple[str, int, Any]]:
-    """Interleave two frame schedules (log_ns, stream, index) in log-time order, generating lazily."""
-    for _ns_t, stream, idx in heapq.merge(a, b):
-        yield from (fa(idx) if stream == 0 else fb(idx))
+    """Interleave two frame schedules (log_ns, stream, index) in log-time order; each stream's frames are
+    computed in index order on its own worker thread (see :class:`_Prefetch`)."""
+    pa, pb = _Prefetch(fa, len(a)), _Prefetch(fb, len(b))
+    try:
+        for _ns_t, stream, _idx in heapq.merge(a, b):
+            yield from (pa.get() if stream == 0 else pb.get())
+    finally:
+        pa.close()
+        pb.close()
 
 
 def labels_path_for(out: str | Path) -> Path:
