@@ -128,3 +128,14 @@ def test_bad_inputs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
 def test_pose_channel_names() -> None:
     assert pose_channel("ProbeToTracker") == "/tracker/probe_to_tracker"
     assert pose_channel("StylusTipToReference") == "/tracker/stylus_tip_to_reference"
+
+
+def test_import_with_plus_config_writes_the_calibration(plus_dir: Path, tmp_path: Path) -> None:
+    src = plus_file("SpinePhantomFreehand.igs.mha")
+    cfg = plus_file("PlusDeviceSet_VolumeReconstructionOnly_SpinePhantom_NN_MEAN.xml")
+    assert main(["import-plus", str(src), "--out", str(tmp_path / "r.mcap"), "--plus-config", str(cfg)]) == 0
+    ((t, c),) = [(t, p) for _, t, p in read(tmp_path / "r.mcap", ["/calibration/image_to_probe"])]
+    assert t == 215_102_186_000
+    np.testing.assert_allclose(c.image_to_probe[0], [-1.57821e-06, 7.85919e-05, -8.03285e-06, 0.0153978])
+    assert main(["export-plus", str(tmp_path / "r.mcap"), "--out", str(tmp_path / "b.igs.mha")]) == 0
+    _assert_same(read_sequence(src), read_sequence(tmp_path / "b.igs.mha"))

@@ -10,6 +10,7 @@ import json
 import sys
 from pathlib import Path
 
+from mlrecon.calib.calibration_file import load_calibration
 from mlrecon.io.plus_mcap import IMAGE_CHANNEL, sequence_to_mcap
 from mlrecon.io.plus_sequence import read_sequence
 
@@ -19,6 +20,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="REC.mcap", help="recording to write")
     p.add_argument(
         "--image-channel", default=IMAGE_CHANNEL, help=f"channel for the frames (default {IMAGE_CHANNEL})"
+    )
+    p.add_argument(
+        "--plus-config",
+        metavar="XML",
+        help="also write this config's Image->Probe Transform (mm -> m) on /calibration/image_to_probe",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
@@ -32,7 +38,8 @@ def run(args: argparse.Namespace) -> int:
         if show and (i % 50 == 0 or i == n - 1):
             print(f"\rimport-plus: frame {i + 1}/{n}", end="", file=sys.stderr, flush=True)
 
-    summary = sequence_to_mcap(seq, out, args.image_channel, progress)
+    calibration = load_calibration(args.plus_config) if args.plus_config else None
+    summary = sequence_to_mcap(seq, out, args.image_channel, progress, calibration)
     if show:
         print(file=sys.stderr)
     result = {"input": str(seq.path), "output": str(out), **summary}

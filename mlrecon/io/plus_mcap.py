@@ -27,10 +27,12 @@ import numpy as np
 from mlrecon.errors import UserError
 from mlrecon.io.mcap_io import Recorder, read, read_metadata
 from mlrecon.io.plus_sequence import PlusSequence, format_matrix
-from mlrecon.runtime.messages import Image, Pose, Text
+from mlrecon.runtime.messages import Calibration, Image, Pose, Scalar, Text
 
 IMAGE_CHANNEL = "/us/image"
 FIELDS_CHANNEL = "/plus/frame_fields"
+CALIBRATION_CHANNEL = "/calibration/image_to_probe"
+LAG_CHANNEL = "/calibration/us_lag"
 MM_PER_M = 1000.0
 
 _ENCODING_OF = {
@@ -100,8 +102,13 @@ def sequence_to_mcap(
     out: str | Path,
     image_channel: str = IMAGE_CHANNEL,
     progress: Callable[[int, int], None] | None = None,
+    calibration: Calibration | None = None,
 ) -> dict[str, object]:
-    """Write ``seq`` as an MCAP recording; returns a summary (channels, counts)."""
+    """Write ``seq`` as an MCAP recording; returns a summary (channels, counts).
+
+    ``calibration`` (SI, e.g. from a PLUS config's Image -> Probe Transform) is written once on
+    ``/calibration/image_to_probe`` at the first frame's time, and its lag on ``/calibration/us_lag``.
+    """
     n = len(seq)
     has_images = seq.images.ndim >= 3 and seq.images.size > 0
     encoding = _encoding(seq) if has_images else ""
@@ -128,6 +135,11 @@ def sequence_to_mcap(
                 "units": "poses in metres (PLUS mm / 1000); frame fields verbatim",
             },
         )
+        if calibration is not None and n:
+            t_first = int(times[0])
+            rec.write(CALIBRATION_CHANNEL, t_first, calibration)
+            rec.write(LAG_CHANNEL, t_first, Scalar(float(calibration.lag_s), "us_lag_s"))
+            counts[CALIBRATION_CHANNEL] = counts[LAG_CHANNEL] = 1
         for i in range(n):
             if progress is not None:
                 progress(i, n)
