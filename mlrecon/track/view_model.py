@@ -5,7 +5,8 @@ rendered with the CPU rasterizer and two sparse point sets are sampled from each
 
 * surface points: visible surface points with their outward normals (for the depth term);
 * contour points: points on the silhouette with the silhouette's outward normal lifted to 3D (for the
-  region term).
+  region term); a silhouette pixel's centre lies about half a pixel inside the silhouette, so each point
+  is moved out by half a pixel at its depth.
 
 Everything is stored in the model frame, so that at run time a tracker picks the view closest to the
 current viewing direction and transforms its points with the pose. The result is cached on disk in
@@ -26,7 +27,7 @@ from mlrecon.geometry.transforms import invert, look_at
 from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import render
 
-VERSION = 2
+VERSION = 3
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:
@@ -189,6 +190,8 @@ def build_view_model(
         ray = pc / np.linalg.norm(pc, axis=1, keepdims=True)
         n3 = n3 - np.sum(n3 * ray, axis=1, keepdims=True) * ray
         n3 /= np.maximum(np.linalg.norm(n3, axis=1, keepdims=True), 1e-12)
+        # a silhouette pixel's centre lies half a pixel inside the true silhouette: move it out
+        pc = pc + n3 * (0.5 * pc[:, 2:3] / f)
         CP[i] = (pc - T_C_M[:3, 3]) @ R
         CN[i] = n3 @ R
     return ViewModel(dirs, SP, SN, CP, CN, center, dims, VC)
