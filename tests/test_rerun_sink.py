@@ -169,3 +169,16 @@ def test_view_writes_an_rrd_of_a_recording(tmp_path: Path, capsys: pytest.Captur
     assert "Image:buffer" in cols["/camera/color"] and "Pinhole:resolution" in cols["/camera"]
     assert main(["view", str(rec_path), "--rrd", str(rrd), "--topic", "/nope"]) == 2
     assert "no channel /nope" in capsys.readouterr().err
+
+
+def test_spawn_without_a_display_is_one_sentence(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is Linux-only")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    from mlrecon.errors import UserError
+
+    with pytest.raises(UserError, match="no display .* use --rrd FILE"):
+        RerunSink(spawn=True)

@@ -31,6 +31,9 @@ Text                                   ``TextLog``
 
 from __future__ import annotations
 
+import os
+import shutil
+import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -53,6 +56,19 @@ def entity_path(topic: str) -> str:
     """Entity path of a channel: the topic without its leading slash (``/a/b`` -> ``a/b``)."""
     path = topic.strip("/")
     return path or "root"
+
+
+def _first_line(e: BaseException) -> str:
+    return (str(e).strip().splitlines() or [type(e).__name__])[0].rstrip(".")
+
+
+def _put_viewer_on_path() -> None:
+    """Let ``spawn`` find the ``rerun`` viewer installed beside this Python (``.venv/bin``) when the
+    virtual environment is not activated."""
+    if shutil.which("rerun") is None:
+        here = Path(sys.executable).parent
+        if (here / "rerun").is_file():
+            os.environ["PATH"] = f"{here}{os.pathsep}{os.environ.get('PATH', '')}"
 
 
 def _pose_rank(topic: str) -> int:
@@ -164,10 +180,19 @@ class RerunSink:
                 raise UserError(f"{self.rrd_path}: folder {self.rrd_path.parent} does not exist")
             self.rec.save(self.rrd_path, default_blueprint=bp)
         if spawn:
+            if sys.platform.startswith("linux") and not (
+                os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+            ):
+                raise UserError(
+                    "no display for a Rerun viewer (DISPLAY and WAYLAND_DISPLAY are unset); use --rrd FILE"
+                )
+            _put_viewer_on_path()
             try:
                 self.rec.spawn(default_blueprint=bp)
             except Exception as e:  # rerun raises plain RuntimeError when no viewer binary can start
-                raise UserError(f"could not start the Rerun viewer ({e}); use --rrd FILE instead") from None
+                raise UserError(
+                    f"could not start the Rerun viewer ({_first_line(e)}); use --rrd FILE"
+                ) from None
         self.rec.log("/", rr.ViewCoordinates.RDF, static=True)  # camera frame = world root, OpenCV axes
         self.counts: dict[str, int] = {}
         self.skipped: dict[str, int] = {}
@@ -314,14 +339,25 @@ class RerunSink:
     # -----------------------------------------------------------------------------------------------------
     def flush(self) -> None:
         """Push everything logged so far to the sinks."""
-        self.rec.flush()
+        try:
+            self.rec.flush()
+        except RuntimeError as e:
+            raise UserError(
+                f"the Rerun viewer did not take the data ({_first_line(e)}); use --rrd FILE"
+            ) from None
 
     def close(self) -> None:
         """Flush and finalise the sinks (the ``.rrd`` footer is written here); idempotent."""
         if self._closed:
             return
         self._closed = True
-        self.rec.flush()
+        try:
+            self.rec.flush()
+        except RuntimeError as e:  # a spawned viewer that died or never came up
+            self.rec.disconnect()
+            raise UserError(
+                f"the Rerun viewer did not take the data ({_first_line(e)}); use --rrd FILE"
+            ) from None
         self.rec.disconnect()
 
     def __enter__(self) -> RerunSink:
