@@ -333,7 +333,7 @@ class McapSource:
         self.library = ""
         self._order = _OrderTracker(True)
         self.chunks_opened = 0
-        with open(self.path, "rb") as f:
+        with self._open() as f:
             head = f.read(len(MAGIC))
             if self.size == 0:
                 raise UserError(f"{self.path}: the file is empty, expected an MCAP recording")
@@ -346,6 +346,12 @@ class McapSource:
                 self._open_by_scan(f)
         #: (bad chunks, skipped records) known after opening; more found while reading get a closing total
         self.damage_at_open = (self.report.bad_chunks, self.report.skipped_records)
+
+    def _open(self) -> IO[bytes]:
+        try:
+            return open(self.path, "rb")  # noqa: SIM115 (used in with-statements)
+        except OSError as e:
+            raise UserError(f"{self.path}: cannot read the recording ({e.strerror or e})") from None
 
     # -----------------------------------------------------------------------------------------------------
     @property
@@ -846,7 +852,7 @@ class McapSource:
         heapq.heapify(heap)
         starts = [h[0] for h in sorted(heap, key=lambda h: h[1])]
         self._order = _OrderTracker(all(a <= b for a, b in zip(starts, starts[1:], strict=False)))
-        with open(self.path, "rb") as f:
+        with self._open() as f:
             while heap:
                 t, order, index, cid, data = heapq.heappop(heap)
                 if index < 0:
@@ -870,7 +876,7 @@ class McapSource:
         if self._metadata_offsets is None:
             return dict(self.metadata)
         out: dict[str, dict[str, str]] = {}
-        with open(self.path, "rb") as f:
+        with self._open() as f:
             for off in self._metadata_offsets:
                 rec = self._record_at(f, off)
                 if rec is None or rec[0] != OP_METADATA or rec[1] > 64 << 20:
