@@ -71,3 +71,12 @@ def test_sink_writes_inside_allowed_folder_only(tmp_path: Path) -> None:
     np.testing.assert_array_equal(r.data, vol.data)
     with pytest.raises(StageConfigError, match="outside the allowed"):
         _stage("sink.volume", tmp_path, path="/etc/evil.nrrd")
+
+
+def test_compound_stage_live_margin_grid(tmp_path: Path) -> None:
+    st, _ = _stage("compound.volume", tmp_path, snapshot_hz=10.0, live_margin_m=0.003, hole_filling="none")
+    outs = _feed(st)
+    assert len(outs) >= 3  # snapshots while compounding, then the final volume
+    final = outs[-1].payload
+    np.testing.assert_allclose(final.origin, [-0.003, -0.003, -0.003], atol=1e-12)
+    assert final.data.shape[0] == 13  # the first frame (z = 0) +- 3 mm; later frames beyond are cut

@@ -30,7 +30,8 @@ class CompoundVolume(Stage):
     Each frame's pose is the pose stream interpolated on SE(3) at ``log_time - lag_s`` (lag from the
     calibration); frames without a usable pose are skipped and counted. With ``bounds_m`` the grid is fixed
     and the volume grows frame by frame: a snapshot goes out every ``1 / snapshot_hz`` seconds of message
-    time. Without it, frames are kept and compounded at the end of the stream into the grid enclosing them.
+    time (``live_margin_m`` instead fixes the grid around the first frame, grown by the margin). Without
+    it, frames are kept and compounded at the end of the stream into the grid enclosing them.
     The final, hole-filled volume is emitted at end of stream.
     """
 
@@ -53,6 +54,12 @@ class CompoundVolume(Stage):
         ),
         "bounds_m": Param(
             list, [], "fixed grid [xmin, ymin, zmin, xmax, ymax, zmax] in m (empty: automatic)"
+        ),
+        "live_margin_m": Param(
+            float,
+            0.0,
+            "with snapshot_hz and no bounds_m: grid = first frame grown by this margin, m",
+            min=0.0,
         ),
         "max_extent_m": Param(float, 1.0, "refuse automatic grids larger than this, m", min=0.01),
         "max_memory_mb": Param(float, 2048.0, "refuse volumes whose buffers need more, MiB", min=1.0),
@@ -136,6 +143,14 @@ class CompoundVolume(Stage):
 
     def _paste(self, t: int, img: np.ndarray, T_C_I: np.ndarray) -> None:
         self.used += 1
+        if not self.bounds and self.config["snapshot_hz"] > 0 and self.config["live_margin_m"] > 0:
+            # Live without bounds: fix the grid around the first posed frame, grown by the margin.
+            from mlrecon.compound.grid import clip_corners
+
+            h, w = img.shape
+            pts = (T_C_I @ clip_corners(w, h).T).T[:, :3]
+            m = self.config["live_margin_m"]
+            self.bounds = [*(pts.min(axis=0) - m).tolist(), *(pts.max(axis=0) + m).tolist()]
         if not self.bounds:
             self.posed.append((t, img, T_C_I))
             return
