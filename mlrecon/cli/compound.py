@@ -162,8 +162,14 @@ def run(args: argparse.Namespace) -> int:
         say(f"compound: {inp} with {args.plus_config}, backend {backend}")
         spacing = None if args.spacing is None else np.full(3, args.spacing)
         res2 = reconstruct_sequence(
-            inp, cfg, backend=backend, spacing_override_mm=spacing, max_bytes=max_bytes
+            inp,
+            cfg,
+            backend=backend,
+            spacing_override_mm=spacing,
+            max_bytes=max_bytes,
+            allow_fallback=args.backend == "auto",
         )
+        backend = res2.backend
         vol, cov = res2.volume, res2.coverage
         warnings += res2.warnings
         info = {

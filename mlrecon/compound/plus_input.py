@@ -33,6 +33,7 @@ class Result:
     frames_used: int
     frames_skipped: int
     warnings: list[str]
+    backend: str = "numpy"
 
 
 def settings_from_config(cfg: PlusReconConfig, *, plus_arithmetic: bool = True) -> Settings:
@@ -70,6 +71,7 @@ def reconstruct_sequence(
     backend: str = "numpy",
     spacing_override_mm: np.ndarray | None = None,
     max_bytes: int | None = None,
+    allow_fallback: bool = False,
 ) -> Result:
     """Reconstruct a PLUS sequence with a PLUS configuration.
 
@@ -81,8 +83,10 @@ def reconstruct_sequence(
         The configuration (or its XML file).
     backend : {"numpy", "opencl"}
         OpenCL needs a compounding that does not depend on PLUS's order-dependent MEAN arithmetic; with
-        ``opencl`` and MEAN, the exact mean is computed instead (documented difference of up to a few grey
-        levels from PLUS).
+        ``opencl`` and MEAN, the exact mean is computed instead (PLUS's truncating incremental mean is darker
+        by about (hits + 1) / 4 grey levels; see docs/compounding.md).
+    allow_fallback : bool
+        Use numpy where OpenCL cannot compound the frames' type (float32) instead of refusing.
     """
     from mlrecon.io.plus_sequence import read_sequence
 
@@ -121,6 +125,13 @@ def reconstruct_sequence(
         )
         if cfg.output_origin is not None:
             grid = Grid(origin=np.asarray(cfg.output_origin, float), spacing=grid.spacing, dims=grid.dims)
+    if backend == "opencl" and frames.dtype not in (np.dtype(np.uint8), np.dtype(np.uint16)):
+        if not allow_fallback:
+            raise UserError(
+                f"{sequence_path}: the OpenCL backend compounds uint8/uint16 frames, not "
+                f"{frames.dtype}; use --backend numpy"
+            )
+        backend = "numpy"
     plus_arith = not (backend == "opencl" and cfg.compounding == "mean")
     settings = settings_from_config(cfg, plus_arithmetic=plus_arith)
     if max_bytes is not None:
@@ -142,7 +153,7 @@ def reconstruct_sequence(
         )
     if not plus_arith:
         warnings.append("OpenCL computes the exact MEAN, not PLUS's truncating incremental mean")
-    return Result(vol, coverage, n, int(use.sum()), int(n - use.sum()), warnings)
+    return Result(vol, coverage, n, int(use.sum()), int(n - use.sum()), warnings, backend)
 
 
 def _int2(v: tuple[float, float] | None) -> tuple[int, int] | None:
