@@ -138,19 +138,26 @@ def test_onnx_export_matches_torch(tmp_path: Path) -> None:
         np.testing.assert_allclose(o2, t2[0].numpy(), atol=1e-5, rtol=0)
 
 
-def test_training_is_deterministic_and_learns() -> None:
-    cfg = TrainConfig(seed=3, epochs=60, n_scans=8, window=64, batch=4, channels1=8, channels2=8)
+def test_training_is_deterministic() -> None:
+    cfg = TrainConfig(seed=3, epochs=3, n_scans=8, window=64, batch=4, channels1=8, channels2=8)
     m1, h1 = train(cfg, log=lambda _: None)
     m2, h2 = train(cfg, log=lambda _: None)
     assert h1["loss"] == h2["loss"]
     for p1, p2 in zip(m1.parameters(), m2.parameters(), strict=True):
         torch.testing.assert_close(p1, p2, rtol=0, atol=0)
-    m3, h3 = train(TrainConfig(**{**cfg.__dict__, "seed": 4}), log=lambda _: None)
+    _, h3 = train(TrainConfig(**{**cfg.__dict__, "seed": 4}), log=lambda _: None)
     assert h3["loss"] != h1["loss"]
-    # On held-out windows the trained network beats the identity (the untrained network).
-    x, y = _pose_batch(99)
-    identity = PoseRefinerNet(cfg.network()).double().eval()
+
+
+def test_training_learns_to_beat_the_identity_on_held_out_windows() -> None:
+    from mlrecon.refine.dataset import WindowSampler, make_scan
+
+    cfg = TrainConfig(seed=3, epochs=40, n_scans=8, window=64, batch=4, lr=2e-3, channels1=16, channels2=16)
+    model, _ = train(cfg, log=lambda _: None)
+    rng = np.random.default_rng(99)
+    x, y = WindowSampler([make_scan(rng, seconds=8.0) for _ in range(4)], 64).batch(rng, np.arange(4))
+    xt, yt = torch.from_numpy(x).double(), torch.from_numpy(y).double()
     with torch.no_grad():
-        before, _ = losses.refiner_loss(*identity(x), y)
-        after, _ = losses.refiner_loss(*m1.double()(x), y)
-    assert float(after) < float(before)
+        before, _ = losses.refiner_loss(xt, xt, yt)  # the identity (an untrained network)
+        after, _ = losses.refiner_loss(*model.double()(xt), yt)
+    assert float(after) < 0.95 * float(before)

@@ -34,6 +34,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=d.batch, help=f"batch size (default {d.batch})")
     p.add_argument("--lr", type=float, default=d.lr, help=f"AdamW learning rate (default {d.lr})")
     p.add_argument(
+        "--spike-rate",
+        type=float,
+        default=d.spike_rate_hz,
+        help=f"spikes per second in the training inputs (default {d.spike_rate_hz})",
+    )
+    p.add_argument(
         "--channels", type=int, default=d.channels1, help=f"feature channels (default {d.channels1})"
     )
     p.add_argument(
@@ -49,7 +55,6 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(
             "train-refiner needs torch: install the 'train' extra (pip install mlrecon[train])"
         ) from e
-    from mlrecon.refine.noise import TrackerErrorModel
     from mlrecon.refine.train import TrainConfig, export_onnx, train, write_metadata
 
     for name in ("epochs", "scans", "window", "batch", "channels"):
@@ -57,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"--{name} must be a positive integer, got {getattr(args, name)}")
     if not args.lr > 0:
         raise UserError(f"--lr must be positive, got {args.lr}")
+    if not args.spike_rate >= 0:
+        raise UserError(f"--spike-rate must be zero or positive, got {args.spike_rate}")
     out: Path = args.out
     if out.suffix != ".onnx":
         raise UserError(f"--out {out}: expected a file name ending in .onnx")
@@ -69,10 +76,11 @@ def run(args: argparse.Namespace) -> int:
         window=args.window,
         batch=args.batch,
         lr=args.lr,
+        spike_rate_hz=args.spike_rate,
         channels1=args.channels,
         channels2=args.channels,
     )
-    model_err = TrackerErrorModel()
+    model_err = cfg.error_model()
     model, history = train(
         cfg, log=lambda m: print(f"train-refiner: {m}", file=sys.stderr, flush=True), error_model=model_err
     )

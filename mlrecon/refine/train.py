@@ -50,6 +50,9 @@ class TrainConfig:
         AdamW weight decay.
     channels1, channels2, kernel : int
         Network size (see :class:`mlrecon.refine.network.RefinerConfig`).
+    spike_rate_hz : float
+        Spike rate of the training error model, per second: 2.5 times the tracker model's 0.12, an
+        augmentation that gives the network more spikes to learn to reject (the benchmark keeps 0.12).
     """
 
     seed: int = 0
@@ -62,9 +65,14 @@ class TrainConfig:
     channels1: int = 48
     channels2: int = 48
     kernel: int = 3
+    spike_rate_hz: float = 0.3
 
     def network(self) -> RefinerConfig:
         return RefinerConfig(self.channels1, self.channels2, self.kernel)
+
+    def error_model(self) -> TrackerErrorModel:
+        """The error model of the training inputs: the tracker model with this config's spike rate."""
+        return dataclasses.replace(TrackerErrorModel(), spike_rate_hz=self.spike_rate_hz)
 
 
 def _deterministic(seed: int) -> None:
@@ -88,6 +96,7 @@ def train(
         ``{"loss": [per-epoch mean], "frames": total training frames, "seconds": wall time, ...}``.
     """
     _deterministic(cfg.seed)
+    error_model = error_model or cfg.error_model()
     rng = np.random.default_rng(cfg.seed)
     t0 = time.perf_counter()
     scans = [make_scan(rng, model=error_model) for _ in range(cfg.n_scans)]
