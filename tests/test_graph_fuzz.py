@@ -1,101 +1,42 @@
 """Property test: the graph loader returns a graph or problems for any YAML-ish text, never raises.
 
-300 cases in the suite; ``MLRECON_FUZZ_CASES=10000 pytest tests/test_graph_fuzz.py`` runs a long campaign.
+300 cases per registry in the suite (the test registry with ``GOOD`` as the spliced seed, and the
+built-in registry with :data:`mlrecon.runtime.graph_fuzz.DEFAULT_GRAPH`);
+``MLRECON_FUZZ_CASES=10000 pytest tests/test_graph_fuzz.py`` or ``mlrecon bench fuzz_all`` runs a long
+campaign. The strategy and the check live in :mod:`mlrecon.runtime.graph_fuzz`.
 """
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_graph_validation import GOOD, REG
 
-from mlrecon.runtime.graph import Problem, load_text
-from mlrecon.runtime.validate import apply_sets, validate_spec
+from mlrecon.runtime.graph_fuzz import SETS, check_graph_text, fuzz_loader, graph_texts
 
-TOKENS = [
-    "stages:",
-    "  - ",
-    "name: ",
-    "uses: ",
-    "inputs: ",
-    "outputs: ",
-    "params: ",
-    "{",
-    "}",
-    "[",
-    "]",
-    ":",
-    ",",
-    "\n",
-    "    ",
-    "/a",
-    "/camera/color",
-    "test.cam",
-    "test.track",
-    "test.check",
-    "&x ",
-    "*x",
-    "!!python/object ",
-    "!!str ",
-    "<<: ",
-    "'",
-    '"',
-    "-",
-    "1e999",
-    "null",
-    "~",
-    "true",
-    "seed: ",
-    "probe: ",
-    "mesh: ",
-    "record: ",
-    "cadence: ",
-    "on_error: ",
-    "skip",
-    "\t",
-    "#",
-    "%YAML 1.1\n",
-    "---\n",
-    "...\n",
-    "? ",
-    "|\n",
-    ">\n",
-    "\x00",
-]
-
-texts = st.one_of(
-    st.lists(st.sampled_from(TOKENS), max_size=40).map("".join),
-    st.text(max_size=200),
-    st.builds(
-        lambda i, j, junk: GOOD[:i] + junk + GOOD[j:],
-        st.integers(0, len(GOOD)),
-        st.integers(0, len(GOOD)),
-        st.lists(st.sampled_from(TOKENS), max_size=5).map("".join),
-    ),
-)
+CASES = int(os.environ.get("MLRECON_FUZZ_CASES", "300"))
 
 
-@settings(
-    max_examples=int(os.environ.get("MLRECON_FUZZ_CASES", "300")),
-    deadline=None,
-    suppress_health_check=[HealthCheck.too_slow],
-)
-@given(
-    texts,
-    st.lists(st.sampled_from(["cam.rate=5", "x=1", "cam.rate=[", "seed=2", "probe.mesh=a"]), max_size=2),
-)
+@settings(max_examples=CASES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(graph_texts(GOOD), st.lists(st.sampled_from(SETS), max_size=2))
 def test_loader_never_raises(text: str, sets: list[str]) -> None:
-    spec, problems = load_text(text, "fuzz.yaml", Path("/tmp"))
-    assert all(isinstance(p, Problem) for p in problems)
-    if spec is None:
-        assert problems
-        return
-    problems = problems + apply_sets(spec, sets)
-    graph, more = validate_spec(spec, None, REG)
-    assert (graph is None) == bool(more)
-    for p in problems + more:
-        assert p.loc.file in ("fuzz.yaml",) or p.loc.file.startswith("--set ")
-        assert isinstance(p.message, str) and p.message
+    assert check_graph_text(text, sets, REG) is None
+
+
+def test_loader_campaign_on_builtin_stages() -> None:
+    r = fuzz_loader(CASES)
+    assert r["cases"] == CASES and r["unhandled"] == 0, r["failures"]
+    assert r["graphs"] > 0 and r["with_problems"] > 0  # the campaign reaches both outcomes
+
+
+def test_check_reports_a_misbehaving_loader(monkeypatch: object) -> None:
+    import mlrecon.runtime.graph_fuzz as gf
+
+    def boom(*_a: object, **_k: object) -> None:
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(gf, "validate_spec", boom)  # type: ignore[attr-defined]
+    err = check_graph_text(gf.DEFAULT_GRAPH, [])
+    assert err is not None and "RuntimeError: boom" in err
