@@ -82,3 +82,41 @@ def test_image_to_probe_geometry() -> None:
     M = T[:3, :3] / np.array([sx, sz, sx])
     assert np.allclose(M.T @ M, np.eye(3)) and np.linalg.det(M) > 0
     assert CFG.width_m == pytest.approx(0.038) and CFG.depth_m == pytest.approx(0.040)
+
+
+def run_scat(scat: np.ndarray) -> np.ndarray:
+    lab = tissue()
+    inst = np.zeros(lab.shape, np.int16)
+    echo = label_echo(lab, inst, np.array([1.0]))
+    return synthesize(lab, echo, CFG, np.random.default_rng(0), scatterers=scat).astype(float)[40:230, 20:-20]
+
+
+def test_tissue_locked_speckle() -> None:
+    from mlrecon.sim.bmode import hashed_scatterers, tissue_scatterers
+
+    rng = np.random.default_rng(0)
+    cells = rng.integers(-(10**6), 10**6, (200_000, 3))
+    z = hashed_scatterers(cells, 11)
+    assert abs(z.real.std() - 1) < 0.01 and abs(z.imag.std() - 1) < 0.01
+    assert abs(z.real.mean()) < 0.01 and abs(np.mean(z.real * z.imag)) < 0.01
+    assert np.array_equal(z, hashed_scatterers(cells, 11))
+    assert not np.array_equal(z, hashed_scatterers(cells, 12))
+    # An image plane (x lateral, z depth) at y = y0, elevation along y.
+    v, u = np.mgrid[0 : CFG.rows, 0 : CFG.columns].astype(float)
+    sx, sz = CFG.spacing
+
+    def plane(y0: float) -> np.ndarray:
+        return np.stack([u * sx, np.full_like(u, y0), 0.05 - v * sz], axis=-1)
+
+    e = np.array([0.0, 1.0, 0.0])
+    s0 = tissue_scatterers(plane(0.01), e, 3)
+    assert abs(np.mean(np.abs(s0) ** 2) - 2.0) < 0.1  # unit variance per component
+
+    def corr(dy: float) -> float:
+        a, b = run_scat(s0), run_scat(tissue_scatterers(plane(0.01 + dy), e, 3))
+        a, b = a - a.mean(), b - b.mean()
+        return float(np.mean(a * b) / np.sqrt(np.mean(a * a) * np.mean(b * b)))
+
+    assert corr(0.0) > 0.98  # the same pose sees the same speckle
+    assert 0.4 < corr(0.0003) < 0.95  # within the beam: partly shared
+    assert corr(0.002) < 0.1  # beyond the beam: independent

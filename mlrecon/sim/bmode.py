@@ -3,11 +3,12 @@ compression.
 
 Per frame (all vectorised): the image grid (rows = depth, columns = lateral) is placed in the phantom by the
 probe pose and the image-to-probe transform; the labels there give per-pixel echogenicity and attenuation.
-Scatterers are circular complex Gaussian (fully developed speckle) scaled by the echogenicity, convolved with
-a separable Gaussian point-spread function (axial sigma from the pulse length, lateral from the beam width),
-so the envelope is Rayleigh distributed and spatially correlated. Specular echoes are added at label
-boundaries. Attenuation accumulates down each column with a per-label coefficient (dB/cm/MHz); the TGC
-compensates the nominal tissue attenuation, so regions under a low-attenuation vessel come out brighter
+Scatterers are circular complex Gaussian (fully developed speckle), fixed in the tissue (a hashed random field
+integrated over the elevational beam, so nearby frames share speckle) and scaled by the echogenicity,
+convolved with a separable Gaussian point-spread function (axial sigma from the pulse length, lateral from
+the beam width), so the envelope is Rayleigh distributed and spatially correlated. Specular echoes are added
+at label boundaries. Attenuation accumulates down each column with a per-label coefficient (dB/cm/MHz); the
+TGC compensates the nominal tissue attenuation, so regions under a low-attenuation vessel come out brighter
 (posterior enhancement). Where a column meets air (label 0) the beam is not coupled and it goes black below.
 Finally ``20 log10`` with a ``dynamic_range_db`` window maps the envelope to uint8.
 """
@@ -89,12 +90,91 @@ class UltrasoundConfig:
         return np.stack([u, v, np.zeros_like(u), np.ones_like(u)], axis=-1)
 
 
+def _splitmix(idx: np.ndarray, seed: int) -> np.ndarray:
+    """splitmix64 hash of integer cell indices (..., 3) int64 and ``seed`` -> (...) uint64."""
+    u = idx.view(np.uint64)
+    with np.errstate(over="ignore"):
+        h = (
+            u[..., 0] * np.uint64(0x9E3779B97F4A7C15)
+            ^ u[..., 1] * np.uint64(0xC2B2AE3D27D4EB4F)
+            ^ u[..., 2] * np.uint64(0x165667B19E3779F9)
+            ^ np.uint64(seed & 0xFFFFFFFFFFFFFFFF)
+        )
+        h ^= h >> np.uint64(30)
+        h *= np.uint64(0xBF58476D1CE4E5B9)
+        h ^= h >> np.uint64(27)
+        h *= np.uint64(0x94D049BB133111EB)
+        h ^= h >> np.uint64(31)
+    return h
+
+
+_U24 = np.float32(np.sqrt(12.0) / 2.0**24)
+
+
+def hashed_scatterers(cells: np.ndarray, seed: int) -> np.ndarray:
+    """A fixed random field: one complex scatterer per integer cell (..., 3), components uniform with zero
+    mean and unit variance (two 24-bit fields of the cell's hash). Sums of many of them (the PSF and the
+    elevational beam) are circular complex Gaussian, i.e. fully developed speckle."""
+    h = _splitmix(cells, seed)
+    re = (h >> np.uint64(40)).astype(np.float32) * _U24 - np.float32(np.sqrt(3.0))
+    im = (h & np.uint64(0xFFFFFF)).astype(np.float32) * _U24 - np.float32(np.sqrt(3.0))
+    return re + np.complex64(1j) * im
+
+
+def tissue_scatterers(
+    points: np.ndarray,
+    elevation: np.ndarray,
+    seed: int,
+    *,
+    beam_sigma_m: float = 0.00035,
+    cell: float = 0.00015,
+) -> np.ndarray:
+    """Tissue-locked scatterers seen by each pixel, integrated over the elevational beam profile.
+
+    The tissue holds one scatterer per ``cell``-metre cube (:func:`hashed_scatterers`), so the same tissue
+    point always scatters the same way whatever the probe pose.
+
+    Parameters
+    ----------
+    points : ndarray
+        (rows, columns, 3) pixel centres in the phantom (or reference) frame, metres.
+    elevation : ndarray
+        (3,) unit elevation direction of the image plane in that frame.
+    seed : int
+        Seeds the tissue's scatterer field (fixed for a recording).
+    beam_sigma_m : float
+        Gaussian elevational beam profile std, metres (about 0.8 mm FWHM slice thickness).
+    cell : float
+        Scatterer cell size, metres; the beam is sampled every ``cell`` over +-1.5 sigma.
+
+    Returns
+    -------
+    ndarray
+        (rows, columns) complex64, unit variance per component: frames from nearby poses share their
+        speckle, frames a beam width apart decorrelate.
+    """
+    e = np.asarray(elevation, float)
+    e = e / np.linalg.norm(e)
+    n = int(np.ceil(1.5 * beam_sigma_m / cell))
+    offs = np.arange(-n, n + 1)
+    w = np.exp(-0.5 * (offs * cell / beam_sigma_m) ** 2)
+    w /= np.sqrt(np.sum(w * w))
+    q = (np.asarray(points, float) / cell).astype(np.float32)  # cell units; float32 is exact enough here
+    e32 = e.astype(np.float32)
+    out = np.zeros(q.shape[:-1], np.complex64)
+    for o, wk in zip(offs, w, strict=True):
+        cells = np.floor(q + np.float32(o) * e32).astype(np.int64)
+        out += np.complex64(wk) * hashed_scatterers(cells, seed)
+    return out
+
+
 def synthesize(
     labels: np.ndarray,
     echo: np.ndarray,
     config: UltrasoundConfig,
     rng: np.random.Generator,
     attenuation: np.ndarray | None = None,
+    scatterers: np.ndarray | None = None,
 ) -> np.ndarray:
     """One B-mode frame.
 
@@ -109,6 +189,9 @@ def synthesize(
         Speckle source.
     attenuation : ndarray, optional
         (rows, columns) dB/cm/MHz; default from :data:`ATTENUATION` by label.
+    scatterers : ndarray, optional
+        (rows, columns) complex unit-variance scatterers (:func:`tissue_scatterers`); default fresh ones
+        from ``rng``.
 
     Returns
     -------
@@ -131,7 +214,12 @@ def synthesize(
     edge[:, 1:] |= labels[:, 1:] != labels[:, :-1]
     edge &= coupled & (labels != BACKGROUND)
     amp = (amp + np.float32(1.5) * edge).astype(np.float32)
-    scat = rng.standard_normal((H, W), dtype=np.float32) + 1j * rng.standard_normal((H, W), dtype=np.float32)
+    if scatterers is None:
+        scat = rng.standard_normal((H, W), dtype=np.float32) + 1j * rng.standard_normal(
+            (H, W), dtype=np.float32
+        )
+    else:
+        scat = scatterers
     field = scat * amp
     sig = (config.axial_psf_m / sz, config.lateral_psf_m / sx)
     re = ndimage.gaussian_filter(field.real, sig, mode="constant")

@@ -35,7 +35,7 @@ from mlrecon.errors import UserError
 from mlrecon.geometry.transforms import invert, make_T, so3_exp
 from mlrecon.render.mesh import Mesh, face_width_of, load_stl, make_linear_probe, probe_frame_from_mesh
 from mlrecon.runtime.messages import Calibration, CameraInfo, Image, Pose, Scalar, Text, Volume
-from mlrecon.sim.bmode import UltrasoundConfig, label_echo, synthesize
+from mlrecon.sim.bmode import UltrasoundConfig, label_echo, synthesize, tissue_scatterers
 from mlrecon.sim.camera import ColorNoiseModel, DepthNoiseModel, astra2_intrinsics, exposure_gains
 from mlrecon.sim.hand import grip_flexion
 from mlrecon.sim.nwire import NWirePhantom, load_phantom_definition, wire_distance, wire_intersections
@@ -228,6 +228,7 @@ class Simulation:
         names = ("probe", "scene", "trajectory", "faults", "depth", "color", "speckle", "grip", "phantom")
         self._rngs = {n: np.random.default_rng(s) for n, s in zip(names, ss.spawn(len(names)), strict=True)}
         self.probe = make_probe_setup(config, self._rngs["probe"])
+        self._speckle_seed = int(self._rngs["speckle"].integers(2**63))
         self.faults: list[FaultEvent] = []
         self.phantom: Phantom | None = None
         self.nwire: NWirePhantom | None = None
@@ -359,7 +360,9 @@ class Simulation:
         pts = (grid @ (T_Ph_P @ self.probe.T_P_I).T)[..., :3]
         labels, inst = labels_fn(pts)
         echo = label_echo(labels, inst, echo_table)
-        img = synthesize(labels, echo, us, self._rngs["speckle"])
+        elevation = (T_Ph_P @ self.probe.T_P_I)[:3, 2]
+        scat = tissue_scatterers(pts, elevation, self._speckle_seed)
+        img = synthesize(labels, echo, us, self._rngs["speckle"], scatterers=scat)
         return img, labels
 
     def _freehand(self, progress: Any) -> Iterator[tuple[str, int, Any]]:
