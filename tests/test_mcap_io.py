@@ -296,3 +296,28 @@ def quiet_read_all(path: Path) -> list[tuple[str, int, object]]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RecordingWarning)
         return list(mcap_io.read(path))
+
+
+def test_concurrent_writers_and_the_flush_timer_lose_nothing(tmp_path: Path) -> None:
+    import threading
+
+    path = tmp_path / "threads.mcap"
+    rec = mcap_io.Recorder(path, flush_interval_s=0.05, chunk_size=3000)
+
+    def writer(k: int) -> None:
+        for i in range(300):
+            rec.write(f"/w{k}", i * 1000 + k, m.Scalar(i))
+
+    threads = [threading.Thread(target=writer, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    rec.close()
+    got: dict[str, list[float]] = {}
+    for topic, _, p in mcap_io.read(path):
+        got.setdefault(topic, []).append(p.value)  # type: ignore[attr-defined]
+    assert got == {f"/w{k}": [float(i) for i in range(300)] for k in range(4)}
+    with open(path, "rb") as f:
+        seqs = [msg.sequence for _, _ch, msg in make_reader(f).iter_messages(topics=["/w0"])]
+    assert seqs == list(range(300))
