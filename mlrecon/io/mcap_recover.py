@@ -22,6 +22,7 @@ skipped is counted in :attr:`McapSource.report` and announced with :class:`Recor
 
 from __future__ import annotations
 
+import array
 import bisect
 import dataclasses
 import heapq
@@ -905,7 +906,7 @@ class _OrderTracker:
         self._max: dict[int, int] = {}
         self._count: dict[int, int] = {}
         self._chunk_max: dict[tuple[int, int], int] = {}
-        self._records: dict[tuple[int, int], list[int]] = {}
+        self._records: dict[tuple[int, int], array.array[int]] = {}  # 8 bytes a message
 
     def note(self, order: int, cid: int, t: int) -> None:
         key = cid if self.running else (order, cid)
@@ -916,7 +917,7 @@ class _OrderTracker:
             return
         table[key] = t
         if not self.running:
-            self._records.setdefault((order, cid), []).append(t)
+            self._records.setdefault((order, cid), array.array("Q")).append(t)
 
     def counts(self) -> dict[int, int]:
         out = dict(self._count)
