@@ -182,3 +182,20 @@ def test_spawn_without_a_display_is_one_sentence(monkeypatch: pytest.MonkeyPatch
 
     with pytest.raises(UserError, match="no display .* use --rrd FILE"):
         RerunSink(spawn=True)
+
+
+def test_us_quad_is_moved_back_by_the_lag_to_where_the_frame_was_acquired(tmp_path: Path) -> None:
+    from mlrecon.runtime.rerun_sink import pose_at
+
+    rrd = tmp_path / "lag.rrd"
+    with RerunSink(rrd_path=rrd) as sink:
+        sink.log("/calibration/image_to_probe", 0, m.Calibration(T_P_I, 0.05))  # 50 ms lag
+        for i in range(11):  # the probe moves +1 cm along camera z every 100 ms
+            sink.log("/probe/pose/tracked", i * 100_000_000, pose(0.30 + 0.01 * i))
+        sink.log("/us/image", 1_000_000_000, m.Image(np.full((32, 64), 9, np.uint8)))
+    quad = np.array(read_rrd(rrd)["/probe/pose/tracked/us_plane"]["Mesh3D:vertex_positions"][0])
+    expected = us_plane_quad(T_P_I, 64, 32)[0] + np.array([0, 0, -0.005])  # pose at 0.95 s is 5 mm behind
+    np.testing.assert_allclose(quad, expected, atol=1e-6)
+    hist = [(0, pose(0.3).T), (100, pose(0.4).T), (200, None)]
+    assert pose_at(hist, 50)[2, 3] == pytest.approx(0.35)  # type: ignore[index]
+    assert pose_at(hist, 150) is None and pose_at(hist, -1) is None and pose_at(hist, 100)[2, 3] == 0.4  # type: ignore[index]

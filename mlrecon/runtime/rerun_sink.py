@@ -12,7 +12,9 @@ Image ``mono8`` on a mask / label      ``SegmentationImage`` (masks 0/255 get an
 channel (name has ``mask``/``label``)
 Image ``mono8`` (B-mode)               ``Image``; the ultrasound channel is also drawn in 3D as a textured
                                        quad under the probe pose entity (``<pose>/us_plane``), placed by
-                                       the image-to-probe calibration T_P_I
+                                       the image-to-probe calibration T_P_I and moved by the probe's
+                                       motion over the calibration's lag_s (the frame was acquired at
+                                       log time - lag_s)
 CameraInfo                             ``Pinhole`` on the channel's parent entity (``/camera/calibration``
                                        -> ``camera``), so ``camera/color`` and ``camera/depth`` project
 Pose (T_C_P)                           ``Transform3D`` (parent = camera = world root) + ``TransformAxes3D``;
@@ -31,10 +33,12 @@ Text                                   ``TextLog``
 
 from __future__ import annotations
 
+import bisect
 import os
 import shutil
 import sys
 import threading
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -42,12 +46,14 @@ import numpy as np
 import rerun as rr
 
 from mlrecon.errors import UserError
+from mlrecon.geometry.transforms import interpolate_pose, invert, transform_points
 from mlrecon.runtime import messages
 from mlrecon.runtime.blueprint import default_blueprint
 
 TIMELINE = "log_time"
 
 _POSE_PRIORITY = ("refined", "tracked", "truth")
+_HISTORY = 256  # poses kept per pose channel for the lag correction of the ultrasound quad
 _CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4}
 _SEGMENTATION_WORDS = ("mask", "label")
 
@@ -56,6 +62,36 @@ def entity_path(topic: str) -> str:
     """Entity path of a channel: the topic without its leading slash (``/a/b`` -> ``a/b``)."""
     path = topic.strip("/")
     return path or "root"
+
+
+def pose_at(history: list[tuple[int, np.ndarray | None]], t_ns: int) -> np.ndarray | None:
+    """Pose at ``t_ns`` interpolated (slerp + linear) between the two valid poses around it.
+
+    Parameters
+    ----------
+    history : list of (int, ndarray or None)
+        (log time ns, (4, 4) T_C_P or None for a missing pose), in time order.
+    t_ns : int
+        Query time, nanoseconds.
+
+    Returns
+    -------
+    ndarray or None
+        (4, 4) pose, or None if ``t_ns`` is outside the history or next to a missing pose.
+    """
+    times = [t for t, _ in history]
+    i = bisect.bisect_right(times, t_ns)
+    if i == 0 or i > len(history):
+        return None
+    t0, T0 = history[i - 1]
+    if T0 is None:
+        return None
+    if t0 == t_ns or i == len(history):
+        return T0 if t0 == t_ns else None
+    t1, T1 = history[i]
+    if T1 is None:
+        return None
+    return interpolate_pose(T0, T1, (t_ns - t0) / (t1 - t0))
 
 
 def _first_line(e: BaseException) -> str:
@@ -197,7 +233,9 @@ class RerunSink:
         self.counts: dict[str, int] = {}
         self.skipped: dict[str, int] = {}
         self.failed: dict[str, tuple[int, str]] = {}  # topic -> (count, last error)
-        self._calib: tuple[int, np.ndarray] | None = None  # (source rank, T_P_I)
+        self._calib: tuple[int, np.ndarray, float] | None = None  # (source rank, T_P_I, lag_s)
+        self._history: dict[str, deque[tuple[int, np.ndarray | None]]] = {}  # pose entity -> (t_ns, T_C_P)
+        self._now = 0
         self._pose_entity: str | None = None
         self._pose_rank_seen = len(_POSE_PRIORITY) + 1
         self._pose_valid: dict[str, bool] = {}
@@ -217,7 +255,8 @@ class RerunSink:
             if handler is None:
                 self.skipped[topic] = self.skipped.get(topic, 0) + 1
                 return
-            self.rec.set_time(TIMELINE, timestamp=np.datetime64(int(log_time_ns), "ns"))
+            self._now = int(log_time_ns)
+            self.rec.set_time(TIMELINE, timestamp=np.datetime64(self._now, "ns"))
             try:
                 handler(self, topic, ent, payload)
             except Exception as e:  # a malformed payload (wrong shape, NaN size) must not stop a run
@@ -259,6 +298,11 @@ class RerunSink:
             return
         h, w = data.shape
         pos, tex = us_plane_quad(self._calib[1], w, h)
+        # The frame shows the probe at (log time - lag) while the pose entity shows it at log time: move the
+        # quad by the probe's motion over the lag so that it sits where the frame was acquired.
+        correction = self._lag_correction(self._pose_entity, self._now, self._calib[2])
+        if correction is not None:
+            pos = transform_points(correction, pos.astype(float)).astype(np.float32)
         grey = data if data.dtype == np.uint8 else np.clip(data, 0, 255).astype(np.uint8)
         self.rec.log(
             f"{self._pose_entity}/us_plane",
@@ -270,6 +314,18 @@ class RerunSink:
                 face_rendering="DoubleSided",  # the plane is seen from both sides as the probe turns
             ),
         )
+
+    def _lag_correction(self, ent: str, now_ns: int, lag_s: float) -> np.ndarray | None:
+        """T_Pnow_Pacq: the probe at acquisition (now - lag) in the frame of the probe shown now, or None
+        when the pose history does not bracket the acquisition time (then the quad is drawn uncorrected)."""
+        if lag_s == 0.0 or not np.isfinite(lag_s):
+            return None
+        hist = [(t, T) for t, T in self._history.get(ent, ()) if t <= now_ns]
+        if not hist or hist[-1][1] is None:
+            return None
+        T_now = hist[-1][1]
+        T_acq = pose_at(hist, now_ns - int(round(lag_s * 1e9)))
+        return None if T_acq is None else invert(T_now) @ T_acq
 
     def _caminfo(self, topic: str, ent: str, p: messages.CameraInfo) -> None:
         parent = ent.rsplit("/", 1)[0] if "/" in ent else ent
@@ -287,6 +343,8 @@ class RerunSink:
         rank = _pose_rank(topic)
         if rank < self._pose_rank_seen:
             self._pose_rank_seen, self._pose_entity = rank, ent
+        hist = self._history.setdefault(ent, deque(maxlen=_HISTORY))
+        hist.append((self._now, np.asarray(p.T, float) if p.valid else None))
         if not p.valid:
             self._pose_valid[ent] = False
             self.rec.log(ent, rr.Clear(recursive=True))
@@ -302,7 +360,7 @@ class RerunSink:
     def _calibration(self, topic: str, ent: str, p: messages.Calibration) -> None:
         rank = 0 if topic.startswith("/calibration") else 1
         if self._calib is None or rank <= self._calib[0]:
-            self._calib = (rank, np.asarray(p.image_to_probe, float))
+            self._calib = (rank, np.asarray(p.image_to_probe, float), float(p.lag_s))
         self.rec.log(f"{ent}/lag_s", rr.Scalars([float(p.lag_s)]))
         if np.isfinite(p.error_m):
             self.rec.log(f"{ent}/error_m", rr.Scalars([float(p.error_m)]))
