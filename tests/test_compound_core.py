@@ -136,12 +136,13 @@ def _plus_mean_loop(n: int, hh: hits.Hits) -> np.ndarray:
                 acc[i] = min(newa, 65535)
             else:
                 value[i] = int(0.99609375 * x + 0.00390625 * value[i])
-        else:
-            f = float(hh.weight[k])
-            r = acc[i] / 256.0
+        else:  # PLUS's 18.14 fixed point: f, r = acc / 256 raw; fixed division rounds half to even
+            f = round(float(hh.weight[k]) * 16384)
+            r = int(acc[i]) * 64
             a = f + r
-            value[i] = math.floor((f * x + r * value[i]) / a + 0.5)
-            acc[i] = 65535 if a * 256 >= 65535 else math.floor(a * 256 + 0.5)
+            q = round((f * x + r * int(value[i])) / a * 16384)
+            value[i] = (q + 8192) >> 14
+            acc[i] = 65535 if a * 256 >= 65535 * 16384 else (a * 256 + 8192) >> 14
     return value
 
 

@@ -46,7 +46,8 @@ def test_ln_maxi_agrees_with_plus(backend: str) -> None:
     assert a.shape == b.shape
     np.testing.assert_allclose(res.volume.origin, ref.origin, atol=1e-5)  # 0.01 mm
     np.testing.assert_allclose(res.volume.spacing, ref.spacing)
-    assert np.mean(np.abs(a - b) <= 1) >= 0.99
+    assert np.mean(np.abs(a - b) <= 1) >= 0.99  # the criterion
+    assert np.mean(a == b) >= 0.9999  # measured: identical voxel values
 
 
 def test_nn_mean_agrees_with_plus() -> None:
@@ -54,6 +55,7 @@ def test_nn_mean_agrees_with_plus() -> None:
     a, b = res.volume.data.astype(int), ref.data.astype(int)
     assert a.shape == b.shape
     np.testing.assert_allclose(res.volume.origin, ref.origin, atol=1e-5)
-    within1 = float(np.mean(np.abs(a - b) <= 1))
-    # Measured 0.980 (the target is 0.99; see docs/compounding.md, "Known differences").
-    assert within1 >= 0.975
+    assert np.mean(np.abs(a - b) <= 1) >= 0.99  # the criterion
+    assert (
+        np.mean(a == b) >= 0.9999
+    )  # measured: identical (PLUS's 18.14 fixed point + truncating mean + STICK)

@@ -65,6 +65,16 @@ def test_trilinear_max_latest_exact(mode: str) -> None:
     np.testing.assert_array_equal(v0, v1)
 
 
+@pytest.mark.parametrize("mode", ["maximum", "latest"])
+def test_plus_fixed_point_trilinear_exact(mode: str) -> None:
+    _opencl_or_skip()
+    frames, Ts, g = _scene()
+    s = Settings(interpolation="linear", compounding=mode, plus_arithmetic=True)
+    (v0, c0), (v1, c1) = _both(s, frames, Ts, g)
+    np.testing.assert_array_equal(c0, c1)
+    np.testing.assert_array_equal(v0, v1)
+
+
 def test_trilinear_mean_within_float_rounding() -> None:
     _opencl_or_skip()
     frames, Ts, g = _scene()

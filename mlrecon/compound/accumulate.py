@@ -181,11 +181,22 @@ def plus_mean(value: np.ndarray, acc: np.ndarray, hits: Hits) -> None:
                 res = np.where(normal, (vin * ACC_UNIT + out * a) / newa, 0.99609375 * vin + 0.00390625 * out)
             value[vox] = res.astype(value.dtype)
             acc[vox] = np.where(normal, np.minimum(newa, ACC_MAX), a).astype(np.uint16)
+        elif integer:
+            # PLUS's 18.14 fixed point (FULL optimization): f and r = acc / 256 as raw fixed values,
+            # (f in + r out) / (f + r) by fixed division (rint of the quotient in 1/16384), then round().
+            one = 1 << 14
+            f = np.rint(hits.weight[sel] * one).astype(np.int64)
+            r = a * (one // ACC_UNIT)
+            tot = f + r
+            num = f * vin.astype(np.int64) + r * out.astype(np.int64)
+            q = np.rint(num.astype(np.float64) / tot * one).astype(np.int64)
+            value[vox] = ((q + one // 2) >> 14).astype(value.dtype)
+            newa = tot * ACC_UNIT
+            acc[vox] = np.where(newa < ACC_MAX * one, (newa + one // 2) >> 14, ACC_MAX).astype(np.uint16)
         else:
             f = hits.weight[sel]
             r = a / float(ACC_UNIT)
             tot = f + r
-            res = (f * vin + r * out) / tot
-            value[vox] = (np.floor(res + 0.5) if integer else res).astype(value.dtype)
+            value[vox] = ((f * vin + r * out) / tot).astype(value.dtype)
             newa = tot * ACC_UNIT
             acc[vox] = np.where(newa < ACC_MAX, np.floor(newa + 0.5), ACC_MAX).astype(np.uint16)

@@ -20,6 +20,14 @@ from mlrecon.compound.grid import FIXED_ONE, FIXED_SHIFT
 from mlrecon.errors import UserError
 
 _HALF = np.int64(1 << (FIXED_SHIFT - 1))
+PLUS_FRAC_BITS = 14  # PLUS's ``fixed`` type: 18.14, round() = (i + 8192) >> 14
+
+
+def _fixed_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """PLUS ``fixed`` multiplication of raw 18.14 values: ``(a * b + 2^13) >> 14``."""
+    return (a * b + (1 << (PLUS_FRAC_BITS - 1))) >> PLUS_FRAC_BITS
+
+
 _FRAC_MASK = np.int64(FIXED_ONE - 1)
 
 
@@ -101,12 +109,18 @@ def linear_hits(
     dims: tuple[int, int, int],
     *,
     min_weight: float = 0.0,
+    plus_fixed: bool = False,
 ) -> Hits:
     """Trilinear-splat hits of a batch of frames (eight corners per pixel, zero weights dropped).
 
     A pixel is pasted only if its whole 2x2x2 cell lies in the grid (PLUS's bounds rule: the upper corner
     index is the floor plus one only where the fraction is non-zero). Corners whose weight is below
     ``min_weight`` are dropped too (PLUS uses 1/8 for LATEST and MAXIMUM compounding).
+
+    With ``plus_fixed`` the weights are computed as PLUS's FULL optimization does, in its 18.14 fixed-point
+    type (``fixed.h``): fractions in 1/16384, products ``(a * b + 8192) >> 14`` in PLUS's order; the
+    matrices must then be quantised to 14 fraction bits (:func:`grid.fixed_point_matrix` with
+    ``frac_bits=14``). The weights stay exact multiples of 1/16384.
 
     Returns
     -------
@@ -131,14 +145,23 @@ def linear_hits(
         f = frac[:, ok]
         r = 1.0 - f
         vals = flat_frames[i, pixel_index[ok]]
+        if plus_fixed:
+            f14 = frac_fixed[:, ok] >> (FIXED_SHIFT - PLUS_FRAC_BITS)
+            r14 = (1 << PLUS_FRAC_BITS) - f14
         corner_vox = []
         corner_w = []
         for j in range(7, -1, -1):
             dx, dy, dz = (j >> 2) & 1, (j >> 1) & 1, j & 1
-            wx = f[0] if dx else r[0]
-            wy = f[1] if dy else r[1]
-            wz = f[2] if dz else r[2]
-            corner_w.append(wx * (wy * wz))
+            if plus_fixed:
+                # PLUS: fdx = x-weight * (y-weight * z-weight), each product rounded in 18.14 fixed point.
+                wyz = _fixed_mul(f14[1] if dy else r14[1], f14[2] if dz else r14[2])
+                w14 = _fixed_mul(f14[0] if dx else r14[0], wyz)
+                corner_w.append(w14.astype(np.float64) / (1 << PLUS_FRAC_BITS))
+            else:
+                wx = f[0] if dx else r[0]
+                wy = f[1] if dy else r[1]
+                wz = f[2] if dz else r[2]
+                corner_w.append(wx * (wy * wz))
             corner_vox.append(((b[2] + dz) * ny + (b[1] + dy)) * nx + (b[0] + dx))
         cw = np.stack(corner_w, axis=1)  # (K, 8) pixel-major, corners 7..0
         cv = np.stack(corner_vox, axis=1)

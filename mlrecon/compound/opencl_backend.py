@@ -131,6 +131,7 @@ class OpenCLAccumulator:
         self.height, self.width = frame_shape
         self.mode = settings.compounding
         self.interp = settings.interpolation
+        self.plus_fixed = np.int32(1 if settings.plus_arithmetic else 0)
         thr = settings.pixel_rejection_threshold
         self.reject = np.uint32(0 if thr is None else max(0, int(np.ceil(thr))))
         self.n_pix = int(pixel_index.size)
@@ -227,10 +228,19 @@ class OpenCLAccumulator:
                 self.reject,
                 np.int32(mode),
                 base,
+                self.plus_fixed,
             )
             if self.mode == "latest":
                 self.k["lin_latest_write"](
-                    self.queue, gsize, None, *common, self.value, self.latest, self.reject, base
+                    self.queue,
+                    gsize,
+                    None,
+                    *common,
+                    self.value,
+                    self.latest,
+                    self.reject,
+                    base,
+                    self.plus_fixed,
                 )
         if self.mode == "latest":
             self.key_base += keys_per_frame * n

@@ -133,7 +133,7 @@ class Reconstructor:
         """(N, 3, 3) int64 fixed-point pixel-to-voxel-index matrices of frames posed by ``T_ref_image``."""
         T = np.asarray(T_ref_image, float).reshape(-1, 4, 4)
         M = np.einsum("ij,njk->nik", self.grid.index_from_reference(), T)
-        fx = fixed_point_matrix(M, 16 if self.settings.plus_arithmetic else 32)
+        fx = fixed_point_matrix(M, 14 if self.settings.plus_arithmetic else 32)
         hits.check_fixed_range(fx, self.width, self.height)
         return fx
 
@@ -169,7 +169,14 @@ class Reconstructor:
                 h = hits.nearest_hits(frames[i : i + 1], fx[i : i + 1], idx, self.grid.dims)
             else:
                 min_w = 0.125 if self.settings.compounding in ("latest", "maximum") else 0.0
-                h = hits.linear_hits(frames[i : i + 1], fx[i : i + 1], idx, self.grid.dims, min_weight=min_w)
+                h = hits.linear_hits(
+                    frames[i : i + 1],
+                    fx[i : i + 1],
+                    idx,
+                    self.grid.dims,
+                    min_weight=min_w,
+                    plus_fixed=self.settings.plus_arithmetic,
+                )
             if len(h) == 0:
                 self.frames_outside += 1
             self._acc.add(h)

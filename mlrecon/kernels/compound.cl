@@ -148,7 +148,7 @@ inline void atomic_add_float(volatile __global float* addr, float x) {
 
 // Trilinear cell of pixel (u, v): base voxel, fractions, and whether the whole 2x2x2 cell is inside.
 inline int lin_cell(__global const long* mats, int f, int u, int v, int nx, int ny, int nz,
-                    long* b, double* fr) {
+                    long* b, long* fr) {
     __global const long* m = mats + 9 * f;
     long inside = 1;
     for (int a = 0; a < 3; ++a) {
@@ -159,9 +159,24 @@ inline int lin_cell(__global const long* mats, int f, int u, int v, int nx, int 
         long n = a == 0 ? nx : (a == 1 ? ny : nz);
         if (base < 0 || upper >= n) inside = 0;
         b[a] = base;
-        fr[a] = (double)frac / 4294967296.0;
+        fr[a] = frac;
     }
     return (int)inside;
+}
+
+// Trilinear weight of corner j (bit 2 = x, bit 1 = y, bit 0 = z) from the raw 32-bit fractions. plus_fixed:
+// PLUS's 18.14 fixed point (fractions in 1/16384, products (a * b + 8192) >> 14), as hits.linear_hits.
+inline double corner_weight(const long* fr, int j, int plus_fixed) {
+    int dx = (j >> 2) & 1, dy = (j >> 1) & 1, dz = j & 1;
+    if (plus_fixed) {
+        long f0 = fr[0] >> 18, f1 = fr[1] >> 18, f2 = fr[2] >> 18;
+        long wx = dx ? f0 : 16384 - f0, wy = dy ? f1 : 16384 - f1, wz = dz ? f2 : 16384 - f2;
+        long wyz = (wy * wz + 8192) >> 14;
+        return (double)((wx * wyz + 8192) >> 14) / 16384.0;
+    }
+    double g0 = (double)fr[0] / 4294967296.0, g1 = (double)fr[1] / 4294967296.0, g2 = (double)fr[2] / 4294967296.0;
+    double wx = dx ? g0 : 1.0 - g0, wy = dy ? g1 : 1.0 - g1, wz = dz ? g2 : 1.0 - g2;
+    return wx * (wy * wz);
 }
 
 // Trilinear splat. mode 0 = MEAN (weighted sums), 1 = MAXIMUM, 2 = LATEST stamps (corners with w >= 1/8).
@@ -169,7 +184,7 @@ __kernel void lin_splat(__global const PIXEL_T* frames, __global const int* segs
                         const int width, const int frame_stride, __global const long* mats,
                         const int nx, const int ny, const int nz,
                         __global float* wsum, __global float* vsum, __global uint* value, __global uint* count,
-                        const uint reject_below, const int mode, const uint base_key) {
+                        const uint reject_below, const int mode, const uint base_key, const int plus_fixed) {
     int c = get_global_id(0), f = get_global_id(1);
     SEGMENT_SETUP
     __global const PIXEL_T* frm = frames + (long)f * frame_stride;
@@ -178,14 +193,11 @@ __kernel void lin_splat(__global const PIXEL_T* frames, __global const int* segs
         uint val = (uint)frm[p];
         if (val < reject_below) continue;
         long b[3];
-        double fr[3];
+        long fr[3];
         if (!lin_cell(mats, f, u0 + k - k0, v, nx, ny, nz, b, fr)) continue;
         for (int j = 7; j >= 0; --j) {
             int dx = (j >> 2) & 1, dy = (j >> 1) & 1, dz = j & 1;
-            double wx = dx ? fr[0] : 1.0 - fr[0];
-            double wy = dy ? fr[1] : 1.0 - fr[1];
-            double wz = dz ? fr[2] : 1.0 - fr[2];
-            double w = wx * (wy * wz);
+            double w = corner_weight(fr, j, plus_fixed);
             if (w <= 0.0) continue;
             long vox = ((b[2] + dz) * ny + (b[1] + dy)) * (long)nx + (b[0] + dx);
             if (mode == 0) {
@@ -206,7 +218,7 @@ __kernel void lin_latest_write(__global const PIXEL_T* frames, __global const in
                                const int width, const int frame_stride, __global const long* mats,
                                const int nx, const int ny, const int nz,
                                __global const uint* stamp, __global uint* value,
-                               const uint reject_below, const uint base_key) {
+                               const uint reject_below, const uint base_key, const int plus_fixed) {
     int c = get_global_id(0), f = get_global_id(1);
     SEGMENT_SETUP
     __global const PIXEL_T* frm = frames + (long)f * frame_stride;
@@ -215,11 +227,11 @@ __kernel void lin_latest_write(__global const PIXEL_T* frames, __global const in
         uint val = (uint)frm[p];
         if (val < reject_below) continue;
         long b[3];
-        double fr[3];
+        long fr[3];
         if (!lin_cell(mats, f, u0 + k - k0, v, nx, ny, nz, b, fr)) continue;
         for (int j = 7; j >= 0; --j) {
             int dx = (j >> 2) & 1, dy = (j >> 1) & 1, dz = j & 1;
-            double w = (dx ? fr[0] : 1.0 - fr[0]) * ((dy ? fr[1] : 1.0 - fr[1]) * (dz ? fr[2] : 1.0 - fr[2]));
+            double w = corner_weight(fr, j, plus_fixed);
             if (w < 0.125) continue;
             long vox = ((b[2] + dz) * ny + (b[1] + dy)) * (long)nx + (b[0] + dx);
             if (stamp[vox] == base_key + (uint)((f * n_pix + k) * 8 + (7 - j))) value[vox] = val;
