@@ -263,17 +263,19 @@ def render_scene(
     normals = np.zeros((H, W, 3), np.float32)
     if mask.any():
         f = fbuf[mask]
-        t = tri[f]
+        # Shade and orient each visible face once, then scatter to its pixels.
+        uf, inv = np.unique(f, return_inverse=True)
+        t = tri[uf]
         n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
         cen = t.mean(axis=1)
         n *= np.where(np.sum(n * cen, axis=1) > 0, -1.0, 1.0)[:, None]  # turn towards the camera
         allcol = np.concatenate(cols)
-        color[mask] = _shade(allcol[f], n, cen, ambient)
+        color[mask] = _shade(allcol[uf], n, cen, ambient)[inv]
         depth[mask] = zbuf[mask].astype(np.float32)
         face_id[mask] = np.concatenate(fidx)[f]
         object_id[mask] = np.concatenate(obj)[f]
-        normals[mask] = n.astype(np.float32)
+        normals[mask] = n.astype(np.float32)[inv]
     return RenderResult(color, depth, mask, face_id, object_id, normals)
 
 
