@@ -217,7 +217,8 @@ CONFIG = """<PlusConfiguration version="2.1">
     <Transform From="Image" To="Probe" Matrix="0.2 0 0 0  0 0.2 0 0  0 0 0.2 0  0 0 0 1" />
   </CoordinateDefinitions>
   <VolumeReconstruction OutputSpacing="0.5 0.5 0.5" ImageCoordinateFrame="Image"
-    ReferenceCoordinateFrame="Tracker" Interpolation="NEAREST_NEIGHBOR" CompoundingMode="MEAN" FillHoles="OFF" />
+    ReferenceCoordinateFrame="Tracker" Interpolation="NEAREST_NEIGHBOR" CompoundingMode="MEAN"
+    FillHoles="OFF" />
 </PlusConfiguration>
 """
 
