@@ -49,12 +49,19 @@ class Accumulator:
     """
 
     def __init__(
-        self, n_voxels: int, mode: str, *, plus_arithmetic: bool = False, dtype: np.dtype | type = np.uint8
+        self,
+        n_voxels: int,
+        mode: str,
+        *,
+        plus_arithmetic: bool = False,
+        dtype: np.dtype | type = np.uint8,
+        fixed_point: bool = True,
     ) -> None:
         if mode not in ("latest", "mean", "maximum"):
             raise ValueError(f"unknown compounding mode {mode!r}")
         self.mode = mode
         self.plus = plus_arithmetic
+        self.fixed_point = fixed_point
         self.dtype = np.dtype(dtype)
         self.n_voxels = int(n_voxels)
         self.hits = np.zeros(n_voxels, np.uint32)
@@ -86,7 +93,7 @@ class Accumulator:
                 else np.bincount(hits.voxel, weights=w, minlength=self.n_voxels)
             )
         elif self.mode == "mean":
-            plus_mean(self.value, self.weight, hits)
+            plus_mean(self.value, self.weight, hits, fixed_point=self.fixed_point)
         elif self.mode == "maximum":
             np.maximum.at(self.value, hits.voxel, hits.value.astype(self.dtype))
             self._mark(hits)
@@ -153,7 +160,7 @@ def _rounds(voxel: np.ndarray) -> list[np.ndarray]:
     return np.split(order[by_rank], np.cumsum(counts)[:-1])
 
 
-def plus_mean(value: np.ndarray, acc: np.ndarray, hits: Hits) -> None:
+def plus_mean(value: np.ndarray, acc: np.ndarray, hits: Hits, *, fixed_point: bool = True) -> None:
     """PLUS's incremental MEAN on integer (or float) values with a uint16 accumulation buffer, in place.
 
     Parameters
@@ -181,7 +188,7 @@ def plus_mean(value: np.ndarray, acc: np.ndarray, hits: Hits) -> None:
                 res = np.where(normal, (vin * ACC_UNIT + out * a) / newa, 0.99609375 * vin + 0.00390625 * out)
             value[vox] = res.astype(value.dtype)
             acc[vox] = np.where(normal, np.minimum(newa, ACC_MAX), a).astype(np.uint16)
-        elif integer:
+        elif integer and fixed_point:
             # PLUS's 18.14 fixed point (FULL optimization): f and r = acc / 256 as raw fixed values,
             # (f in + r out) / (f + r) by fixed division (rint of the quotient in 1/16384), then round().
             one = 1 << 14
@@ -197,6 +204,7 @@ def plus_mean(value: np.ndarray, acc: np.ndarray, hits: Hits) -> None:
             f = hits.weight[sel]
             r = a / float(ACC_UNIT)
             tot = f + r
-            value[vox] = ((f * vin + r * out) / tot).astype(value.dtype)
+            res = (f * vin + r * out) / tot
+            value[vox] = (np.floor(res + 0.5) if integer else res).astype(value.dtype)
             newa = tot * ACC_UNIT
             acc[vox] = np.where(newa < ACC_MAX, np.floor(newa + 0.5), ACC_MAX).astype(np.uint16)

@@ -131,7 +131,7 @@ class OpenCLAccumulator:
         self.height, self.width = frame_shape
         self.mode = settings.compounding
         self.interp = settings.interpolation
-        self.plus_fixed = np.int32(1 if settings.plus_arithmetic else 0)
+        self.plus_fixed = np.int32(1 if settings.plus_arithmetic and settings.plus_fixed_point else 0)
         thr = settings.pixel_rejection_threshold
         self.reject = np.uint32(0 if thr is None else max(0, int(np.ceil(thr))))
         self.n_pix = int(pixel_index.size)

@@ -42,6 +42,7 @@ def settings_from_config(cfg: PlusReconConfig, *, plus_arithmetic: bool = True) 
         interpolation=cfg.interpolation,
         compounding=cfg.compounding,
         plus_arithmetic=plus_arithmetic,
+        plus_fixed_point=cfg.optimization == "FULL",
         clip_origin=cfg.clip_origin,
         clip_size=cfg.clip_size,
         fan_angles_deg=cfg.fan_angles_deg,

@@ -32,7 +32,10 @@ class Settings:
     interpolation : {"nearest", "linear"}
     compounding : {"latest", "mean", "maximum"}
     plus_arithmetic : bool
-        Reproduce PLUS's integer accumulation (order-dependent MEAN); numpy backend only.
+        Reproduce PLUS's arithmetic (order-dependent MEAN on the numpy backend only).
+    plus_fixed_point : bool
+        With ``plus_arithmetic``: PLUS's FULL optimization, 18.14 fixed-point positions and weights
+        (otherwise PARTIAL/NONE: double precision).
     clip_origin, clip_size : (float, float) or None
         Clip rectangle, pixels.
     fan_angles_deg, fan_origin_px, fan_radius_start_px, fan_radius_stop_px :
@@ -48,6 +51,7 @@ class Settings:
     interpolation: str = "nearest"
     compounding: str = "mean"
     plus_arithmetic: bool = False
+    plus_fixed_point: bool = True
     clip_origin: tuple[float, float] | None = None
     clip_size: tuple[float, float] | None = None
     fan_angles_deg: tuple[float, float] = (0.0, 0.0)
@@ -86,6 +90,7 @@ class Reconstructor:
         backend: str = "numpy",
     ) -> None:
         settings.validate()
+        self._plus_fixed = settings.plus_arithmetic and settings.plus_fixed_point
         self.grid = grid
         self.settings = settings
         self.height, self.width = int(frame_shape[0]), int(frame_shape[1])
@@ -124,6 +129,7 @@ class Reconstructor:
                 grid.n_voxels,
                 settings.compounding,
                 plus_arithmetic=settings.plus_arithmetic,
+                fixed_point=self._plus_fixed,
                 dtype=self.dtype,
             )
         else:
@@ -133,7 +139,7 @@ class Reconstructor:
         """(N, 3, 3) int64 fixed-point pixel-to-voxel-index matrices of frames posed by ``T_ref_image``."""
         T = np.asarray(T_ref_image, float).reshape(-1, 4, 4)
         M = np.einsum("ij,njk->nik", self.grid.index_from_reference(), T)
-        fx = fixed_point_matrix(M, 14 if self.settings.plus_arithmetic else 32)
+        fx = fixed_point_matrix(M, 14 if self._plus_fixed else 32)
         hits.check_fixed_range(fx, self.width, self.height)
         return fx
 
@@ -175,7 +181,7 @@ class Reconstructor:
                     idx,
                     self.grid.dims,
                     min_weight=min_w,
-                    plus_fixed=self.settings.plus_arithmetic,
+                    plus_fixed=self._plus_fixed,
                 )
             if len(h) == 0:
                 self.frames_outside += 1
