@@ -60,10 +60,16 @@ class StageFailed(Exception):
 
     def __init__(self, stage: str, channel: str, log_time_ns: int, error: BaseException) -> None:
         self.stage, self.channel, self.log_time_ns, self.error = stage, channel, log_time_ns, error
-        super().__init__(
-            f"stage {stage!r} failed on {channel} at log time {log_time_ns} ns "
-            f"({log_time_ns / 1e9:.6f} s): {type(error).__name__}: {error}"
-        )
+        super().__init__(f"{failure_text(stage, channel, log_time_ns)}: {type(error).__name__}: {error}")
+
+
+def failure_text(stage: str, channel: str, log_time_ns: int) -> str:
+    """``stage 'x' failed on /chan at log time T ns (S s)``; for ``finish`` / ``generate`` (no message,
+    ``log_time_ns < 0``): ``stage 'x' failed at the end of the stream (finish)``."""
+    if log_time_ns < 0:
+        where = "at the end of the stream" if channel == "(finish)" else "while generating"
+        return f"stage {stage!r} failed {where} {channel}"
+    return f"stage {stage!r} failed on {channel} at log time {log_time_ns} ns ({log_time_ns / 1e9:.6f} s)"
 
 
 class SetupFailed(Exception):
@@ -156,8 +162,14 @@ class Cadence:
 class Runner:
     """One stage instance with its wiring, statistics, cadence state and error policy."""
 
-    def __init__(self, node: Node, make_context: Callable[[Node], StageContext]) -> None:
+    def __init__(
+        self,
+        node: Node,
+        make_context: Callable[[Node], StageContext],
+        warn: Callable[[str], None] | None = None,
+    ) -> None:
         self.node = node
+        self._warn = warn
         self.name = node.name
         self.stats = Stats(node.name)
         self._make_context = make_context
@@ -206,6 +218,12 @@ class Runner:
         self.stats.errors += 1
         if self.on_error == "stop":
             raise StageFailed(self.name, channel, t, exc) from exc
+        if self._warn is not None:
+            then = "message skipped" if self.on_error == "skip" else "stage restarted"
+            self._warn(
+                f"{failure_text(self.name, channel, t)}: {type(exc).__name__}: {exc}; "
+                f"{then} (on_error: {self.on_error}, error {self.stats.errors})"
+            )
         if self.on_error == "restart":
             self.restart()
 
@@ -252,6 +270,12 @@ class Runner:
                 self.stats.errors += 1
                 if self.on_error == "stop":
                     raise StageFailed(self.name, "(generate)", -1, e) from e
+                if self._warn is not None:
+                    then = "source ended" if self.on_error == "skip" else "source restarted"
+                    self._warn(
+                        f"{failure_text(self.name, '(generate)', -1)}: {type(e).__name__}: {e}; "
+                        f"{then} (on_error: {self.on_error})"
+                    )
                 if self.on_error == "skip":
                     return
                 self.restart()
@@ -399,7 +423,7 @@ class Scheduler:
     def _create_runners(self) -> None:
         self.runners = []
         for node in self.graph.nodes:
-            self.runners.append(Runner(node, self._context))
+            self.runners.append(Runner(node, self._context, self.warn))
 
     def _emit(self, channel: str, t: int, payload: Any, raw: tuple[str, bytes] | None) -> None:
         """Record and log one published message (not the delivery)."""
