@@ -167,6 +167,7 @@ class Reconstructor:
             return int(self._cl.add(frames, fx))
         pix = self.pixel_index
         total = 0
+        batch: list[hits.Hits] = []
         for i in range(frames.shape[0]):
             idx = pix
             if self.settings.pixel_rejection_threshold is not None:
@@ -185,8 +186,17 @@ class Reconstructor:
                 )
             if len(h) == 0:
                 self.frames_outside += 1
-            self._acc.add(h)
+            batch.append(h)
             total += len(h)
+        # One accumulation per batch (one bincount over all its hits, paste order kept).
+        weights = [b.weight for b in batch]
+        self._acc.add(
+            hits.Hits(
+                np.concatenate([b.voxel for b in batch]),
+                np.concatenate([b.value for b in batch]),
+                None if weights[0] is None else np.concatenate([w for w in weights if w is not None]),
+            )
+        )
         return total
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
