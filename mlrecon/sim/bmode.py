@@ -220,6 +220,9 @@ def synthesize(
         )
     else:
         scat = scatterers
+    # Reflectors (wires, a tank bottom) are specular: a coherent echo, not speckle, so their blobs are
+    # centred on them. The amplitude of 1.4 matches the RMS of a speckle scatterer.
+    scat = np.where(labels == REFLECTOR, np.complex64(1.4), scat).astype(np.complex64)
     field = scat * amp
     sig = (config.axial_psf_m / sz, config.lateral_psf_m / sx)
     re = ndimage.gaussian_filter(field.real, sig, mode="constant")
