@@ -59,3 +59,30 @@ def test_nn_mean_agrees_with_plus() -> None:
     assert (
         np.mean(a == b) >= 0.9999
     )  # measured: identical (PLUS's 18.14 fixed point + truncating mean + STICK)
+
+
+def test_other_plus_attributes_run(tmp_path) -> None:
+    """Fan, clip rectangle, pixel rejection, skip interval, LATEST and chained hole filling are honoured."""
+    src = plus_file("PlusDeviceSet_VolumeReconstructionOnly_SpinePhantom_NN_MEAN.xml").read_text()
+    start, end = src.index("<VolumeReconstruction"), src.index("</VolumeReconstruction>")
+    recon = """<VolumeReconstruction OutputSpacing="0.8 0.8 0.8"
+      ClipRectangleOrigin="40 30" ClipRectangleSize="700 500"
+      FanAnglesDeg="-25 25" FanOriginPixel="410 -50" FanRadiusStartPixel="80" FanRadiusStopPixel="560"
+      Interpolation="LINEAR" CompoundingMode="LATEST" PixelRejectionThreshold="5" SkipInterval="2"
+      Optimization="FULL" FillHoles="ON" NumberOfThreads="2">
+      <HoleFilling>
+        <HoleFillingElement Type="GAUSSIAN" Size="3" Stdev="0.7" MinimumKnownVoxelsRatio="0.3" />
+        <HoleFillingElement Type="STICK" StickLengthLimit="5" NumberOfSticksToUse="2" />
+      </HoleFilling>
+    """
+    cfg = tmp_path / "c.xml"
+    cfg.write_text(src[:start] + recon + src[end:])
+    seq = plus_file("SpinePhantomFreehand.igs.mha")
+    res = reconstruct_sequence(seq, cfg)
+    assert res.frames_used == 11 and res.warnings == []
+    full = (147 * 0.5 / 0.8) * (106 * 0.5 / 0.8) * (105 * 0.5 / 0.8)  # unclipped extent at 0.8 mm
+    assert res.volume.data.size < 0.9 * full  # the clip rectangle shrinks the extent
+    np.testing.assert_allclose(res.volume.spacing, 0.0008)
+    filled = np.count_nonzero(res.volume.data)
+    hit = np.count_nonzero(res.coverage)
+    assert filled > hit > 0
