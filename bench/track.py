@@ -268,7 +268,11 @@ def _recovery(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
         for ev in events:
             t1 = int(ev["t1"] * 1e9)
             t0 = int(ev["t0"] * 1e9)
-            t_vis = next((t for t, v in vis if t >= t1 and v > 0.5), t1)
+            # visible again: after the last frame of the fault window whose visible fraction is under half
+            # the scan's median (the hand hides part of the probe all along); t1 if it never drops
+            v_med = float(np.median([v for _t, v in vis])) if vis else 1.0
+            low = [t for t, v in vis if t0 <= t <= t1 + 1_000_000_000 and v < 0.5 * v_med]
+            t_vis = next((t for t, _v in vis if t > low[-1]), t1) if low else t1
             fired = any(c.diverged for t, c in checks if t0 <= t <= t_vis + 1_000_000_000)
             back = next((int(t) for t, g in zip(est.t_ns, good, strict=True) if g and t >= t_vis), None)
             lost_accuracy = bool(np.any(~good[(est.t_ns >= t0) & (est.t_ns < t_vis)]))

@@ -3,7 +3,7 @@
 1. Hypotheses: every view of the sparse view model (directions on a sphere) times ``n_inplane`` rotations
    about the viewing ray. Each rotation puts the model so that the camera sees it from that view; the
    translation makes the view's visible-surface centroid coincide with the centroid of the masked depth
-   (``t = c_cloud - R c_view``).
+   (``t = c_cloud - R c_view``); optionally (``axis_shifts``) also shifted along the probe axis.
 2. Coarse score of all hypotheses at once from the sparse points: the view's surface points must land in
    the mask on a measured depth that agrees (truncated absolute depth error), its contour points on the
    mask's boundary (truncated distance transform).
@@ -89,6 +89,7 @@ def coarse_scores(
     K: np.ndarray,
     trunc_m: float = 0.02,
     trunc_px: float = 20.0,
+    occlusion_m: float = 0.004,
 ) -> np.ndarray:
     """Cost (lower is better) of every hypothesis from its view's sparse points.
 
@@ -129,6 +130,9 @@ def coarse_scores(
     zm = depth[v, u]
     good = ins & mask[v, u] & (zm > 0)
     err = np.where(good, np.minimum(np.abs(zm - ps[..., 2]), trunc_m) / trunc_m, 1.0)
+    # a model point behind a nearer measurement (the hand) is unknown, not wrong
+    occluded = ins & (zm > 0) & (zm < ps[..., 2] - occlusion_m) & ~good
+    err = np.where(occluded, 0.5, err)
     uc, vc, insc = proj(pc)
     cerr = np.where(insc, np.minimum(dist_out[vc, uc], trunc_px) / trunc_px, 1.0)
     return np.asarray(err.mean(axis=1) + cerr.mean(axis=1))
@@ -142,6 +146,7 @@ def render_score(
     K: np.ndarray,
     trunc_m: float = 0.01,
     color: np.ndarray | None = None,
+    occlusion_m: float = 0.004,
     trunc_rgb: float = 60.0,
 ) -> tuple[float, float, float]:
     """(score, IoU, depth agreement) of pose ``T`` by rendering the mesh.
@@ -150,13 +155,15 @@ def render_score(
     ``color``) being the truncated RGB match (after one gain for the exposure) of the rendered mesh
     colours with the observed colours where both see the probe: it tells a pose from its near-symmetric
     twin (a probe turned by 180 degrees about its axis) when the mesh carries colours. Rendered pixels
-    behind a nearer measurement (an occluder such as the hand, by more than ``trunc_m``) are left out of
-    the IoU, so that a correct pose of a partly hidden probe still scores high.
+    behind a nearer measurement (an occluder such as the hand, by more than ``occlusion_m``) are left out of
+    the IoU, and so are rendered pixels on depth holes outside the mask, so that a correct pose of a partly
+    hidden probe still scores high.
     """
     H, W = mask.shape
     r = render(mesh, T, K, W, H)
-    occluded = r.mask & (depth > 0) & (depth < r.depth - trunc_m)
-    vis = r.mask & ~occluded
+    occluded = r.mask & (depth > 0) & (depth < r.depth - occlusion_m)
+    unknown = r.mask & (depth <= 0) & ~mask  # depth holes (projector shadows) outside the mask
+    vis = r.mask & ~occluded & ~unknown
     inter = vis & mask
     union = vis | mask
     iou = float(inter.sum()) / max(float(union.sum()), 1.0)
@@ -191,6 +198,7 @@ def global_search(
     d_max: float = 2.0,
     min_pixels: int = 50,
     view_stride: int = 1,
+    axis_shifts: tuple[float, ...] = (),
 ) -> SearchResult:
     """Find the object's pose from its segmentation and the depth (see the module docstring).
 
@@ -222,6 +230,8 @@ def global_search(
         Fewest valid masked depth pixels to attempt a search.
     view_stride : int
         Use every ``view_stride``-th view of the view model (coarser, faster search).
+    axis_shifts : tuple of float
+        Extra translation hypotheses shifted along the probe axis by these fractions of the mesh length.
 
     Returns
     -------
@@ -249,6 +259,14 @@ def global_search(
     )
     R, views = hypotheses(sub, c, n_inplane)
     t = c[None, :] - np.einsum("nij,nj->ni", R, sub.visible_centroids[views])
+    if axis_shifts:
+        # the hand often hides the middle of the probe, so the visible centroid may sit towards either end:
+        # also try the translation shifted along the probe's long axis (z of {P})
+        zax = R[:, :, 2]
+        shifts = [0.0] + [f * float(vm.bbox_dims[2]) for f in axis_shifts]
+        R = np.concatenate([R] * len(shifts))
+        views = np.concatenate([views] * len(shifts))
+        t = np.concatenate([t + sh * zax for sh in shifts])
     boundary = m ^ ndimage.binary_erosion(m)
     dist_out = ndimage.distance_transform_edt(~boundary)
     costs = np.empty(len(R))
