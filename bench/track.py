@@ -16,7 +16,8 @@ Options (``-o KEY=VALUE``):
   within 5 mm and 5 deg of the truth) within 1 s of the probe being visible again.
 
 Other options: ``seconds``, ``seeds``, ``trials``, ``first_seed`` (default 100: seeds unlike the tests'),
-``resolution`` (default 640x480), ``keep`` (keep the recordings in ``workdir``).
+``resolution`` (default 640x480), ``keep=DIR`` (keep the recordings there), ``recordings=DIR`` (accuracy:
+use ``DIR/<mode>_<seed>.mcap`` where it exists instead of simulating again).
 """
 
 from __future__ import annotations
@@ -213,9 +214,17 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
     for mode in str(opts.get("modes", "linear,back-and-forth,spiral")).split(","):
         runs = []
         for seed in range(first, first + seeds):
-            rec = simulate(
-                workdir / f"{mode}_{seed}.mcap", mode, seed, seconds, str(opts.get("resolution", "640x480"))
-            )
+            given = Path(str(opts["recordings"])) / f"{mode}_{seed}.mcap" if opts.get("recordings") else None
+            if given is not None and given.is_file():
+                rec = given  # re-evaluate the chain on recordings simulated before
+            else:
+                rec = simulate(
+                    workdir / f"{mode}_{seed}.mcap",
+                    mode,
+                    seed,
+                    seconds,
+                    str(opts.get("resolution", "640x480")),
+                )
             res = run_chain(rec, workdir / f"{mode}_{seed}.out.mcap", workdir)
             m = pose_metrics(_poses(res, "/probe/pose/tracked"), _poses(rec, "/truth/probe_pose"))
             checks = _checks(res)
@@ -226,7 +235,8 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
             m["false_alarms"] = fa
             runs.append(m)
             if not opts.get("keep"):
-                rec.unlink(missing_ok=True)
+                if rec != given:
+                    rec.unlink(missing_ok=True)
                 res.unlink(missing_ok=True)
         out["modes"][mode] = {"summary": summarize(runs, (*METRICS, "missing_pct")), "runs": runs}
     out["false_alarms_per_min"] = alarms / minutes if minutes else None
