@@ -111,6 +111,15 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     warnings: list[str] = []
     say = (lambda m: None) if args.json else (lambda m: print(m, file=sys.stderr))
+    last = [0.0]
+
+    def progress(done: int, total: int) -> None:
+        now = time.perf_counter()
+        if not args.json and (now - last[0] > 0.5 or done == total):
+            last[0] = now
+            end = "\n" if done == total else ""
+            print(f"\rcompound: {done}/{total} frames", end=end, file=sys.stderr, flush=True)
+
     if inp.suffix.lower() == ".mcap":
         from mlrecon.compound.reconstruct import Settings
         from mlrecon.compound.recording import read_recording, reconstruct_recording
@@ -130,7 +139,12 @@ def run(args: argparse.Namespace) -> int:
         backend = _backend(args.backend, False)
         say(f"compound: {len(rec.frames)} frames posed by {rec.pose_channel}, backend {backend}")
         res = reconstruct_recording(
-            rec, settings, spacing_m=(args.spacing or 0.5) * 1e-3, max_gap_s=args.max_gap, backend=backend
+            rec,
+            settings,
+            spacing_m=(args.spacing or 0.5) * 1e-3,
+            max_gap_s=args.max_gap,
+            backend=backend,
+            progress=progress,
         )
         vol, cov = res.volume, res.coverage
         info = {
@@ -168,6 +182,7 @@ def run(args: argparse.Namespace) -> int:
             spacing_override_mm=spacing,
             max_bytes=max_bytes,
             allow_fallback=args.backend == "auto",
+            progress=progress,
         )
         backend = res2.backend
         vol, cov = res2.volume, res2.coverage

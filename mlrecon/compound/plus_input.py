@@ -10,6 +10,7 @@ until the result is turned into an SI :class:`~mlrecon.runtime.messages.Volume`.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -73,6 +74,7 @@ def reconstruct_sequence(
     spacing_override_mm: np.ndarray | None = None,
     max_bytes: int | None = None,
     allow_fallback: bool = False,
+    progress: Callable[[int, int], None] | None = None,
 ) -> Result:
     """Reconstruct a PLUS sequence with a PLUS configuration.
 
@@ -88,6 +90,8 @@ def reconstruct_sequence(
         by about (hits + 1) / 4 grey levels; see docs/compounding.md).
     allow_fallback : bool
         Use numpy where OpenCL cannot compound the frames' type (float32) instead of refusing.
+    progress : callable, optional
+        ``progress(done, total)`` after each frame.
     """
     from mlrecon.io.plus_sequence import read_sequence
 
@@ -138,8 +142,11 @@ def reconstruct_sequence(
     if max_bytes is not None:
         settings.max_bytes = max_bytes
     rec = Reconstructor(grid, (h, w), settings, dtype=frames.dtype, backend=backend)
-    for i in np.flatnonzero(use):
+    used = np.flatnonzero(use)
+    for k, i in enumerate(used):
         rec.add_frames(frames[i : i + 1], T[i : i + 1])
+        if progress is not None:
+            progress(k + 1, used.size)
     data, coverage = rec.finish()
     vol = Volume(
         data=data,

@@ -8,6 +8,7 @@ camera metres), with ``T_C_P(t)`` interpolated at the frame's acquisition time (
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -131,6 +132,7 @@ def reconstruct_recording(
     max_extent_m: float = 1.0,
     backend: str = "numpy",
     grid: Grid | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> RecordingResult:
     """Compound a recording's frames in the camera frame (see module docstring)."""
     T, ok, missing, gap = image_to_camera(rec, max_gap_s)
@@ -155,6 +157,8 @@ def reconstruct_recording(
     for start in range(0, idx.size, 16):
         sel = idx[start : start + 16]
         r.add_frames(rec.frames[sel], T[sel])
+        if progress is not None:
+            progress(min(start + 16, idx.size), idx.size)
     data, cov = r.finish()
     vol = Volume(
         data=data,
