@@ -109,15 +109,26 @@ def _splitmix(idx: np.ndarray, seed: int) -> np.ndarray:
 
 
 _U24 = np.float32(np.sqrt(12.0) / 2.0**24)
+_HALF = np.float32(np.sqrt(3.0))
+
+
+def _hashed_parts(cells: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Real and imaginary parts (float32) of :func:`hashed_scatterers`."""
+    h = _splitmix(cells, seed)
+    re = (h >> np.uint64(40)).astype(np.float32)
+    re *= _U24
+    re -= _HALF
+    im = (h & np.uint64(0xFFFFFF)).astype(np.float32)
+    im *= _U24
+    im -= _HALF
+    return re, im
 
 
 def hashed_scatterers(cells: np.ndarray, seed: int) -> np.ndarray:
     """A fixed random field: one complex scatterer per integer cell (..., 3), components uniform with zero
     mean and unit variance (two 24-bit fields of the cell's hash). Sums of many of them (the PSF and the
     elevational beam) are circular complex Gaussian, i.e. fully developed speckle."""
-    h = _splitmix(cells, seed)
-    re = (h >> np.uint64(40)).astype(np.float32) * _U24 - np.float32(np.sqrt(3.0))
-    im = (h & np.uint64(0xFFFFFF)).astype(np.float32) * _U24 - np.float32(np.sqrt(3.0))
+    re, im = _hashed_parts(cells, seed)
     return re + np.complex64(1j) * im
 
 
@@ -145,7 +156,7 @@ def tissue_scatterers(
     beam_sigma_m : float
         Gaussian elevational beam profile std, metres (about 0.8 mm FWHM slice thickness).
     cell : float
-        Scatterer cell size, metres; the beam is sampled every ``cell`` over +-1.5 sigma.
+        Scatterer cell size, metres; the beam is sampled every ``cell`` over +-1.2 sigma.
 
     Returns
     -------
@@ -155,17 +166,20 @@ def tissue_scatterers(
     """
     e = np.asarray(elevation, float)
     e = e / np.linalg.norm(e)
-    n = int(np.ceil(1.5 * beam_sigma_m / cell))
+    n = int(np.ceil(1.2 * beam_sigma_m / cell))
     offs = np.arange(-n, n + 1)
     w = np.exp(-0.5 * (offs * cell / beam_sigma_m) ** 2)
     w /= np.sqrt(np.sum(w * w))
     q = (np.asarray(points, float) / cell).astype(np.float32)  # cell units; float32 is exact enough here
     e32 = e.astype(np.float32)
-    out = np.zeros(q.shape[:-1], np.complex64)
+    acc_re = np.zeros(q.shape[:-1], np.float32)
+    acc_im = np.zeros(q.shape[:-1], np.float32)
     for o, wk in zip(offs, w, strict=True):
         cells = np.floor(q + np.float32(o) * e32).astype(np.int64)
-        out += np.complex64(wk) * hashed_scatterers(cells, seed)
-    return out
+        re, im = _hashed_parts(cells, seed)
+        acc_re += np.float32(wk) * re
+        acc_im += np.float32(wk) * im
+    return acc_re + np.complex64(1j) * acc_im
 
 
 def synthesize(
