@@ -6,7 +6,7 @@ the CPU time of this process (``cpu_s``: less sensitive than wall time to other 
 the file size, and a per-frame split. The baseline, measured on the same frames in the same run, is the
 naive renderer: the whole scene (table, phantom, probe, hand) re-rasterised at full frame every frame, against
 ours (static scene rendered once, moving objects rasterised in their pixel box and z-merged);
-``render_speedup`` = naive ms per frame / ours ms per frame.
+``render_speedup`` = naive CPU ms per frame / ours CPU ms per frame.
 
 Options: ``seconds=S`` (default 10, quick 2), ``resolution=WxH`` (default 640x480), ``phantom=A|B|C``,
 ``mode=...``, ``probe_mesh=FILE.stl``, ``frames=N`` frames for the render comparison (default 30, quick 10).
@@ -56,10 +56,10 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     poses = scene.T_C_Ph @ sim.trajectory.poses(t)
     flex = grip_flexion(t, np.random.default_rng(1))
     phantom_mesh = sim.phantom.mesh()
-    t1 = time.perf_counter()
+    t1 = time.process_time()
     ours = [scene.render(poses[k], flex[k]) for k in range(n_cmp)]
-    ours_ms = (time.perf_counter() - t1) / n_cmp * 1e3
-    t2 = time.perf_counter()
+    ours_ms = (time.process_time() - t1) / n_cmp * 1e3
+    t2 = time.process_time()
     naive = []
     for k in range(n_cmp):
         naive.append(
@@ -76,7 +76,7 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
                 background=(40, 40, 45),
             )
         )
-    naive_ms = (time.perf_counter() - t2) / n_cmp * 1e3
+    naive_ms = (time.process_time() - t2) / n_cmp * 1e3
     same = all(np.array_equal(a.depth, b.depth) for a, b in zip(ours, naive, strict=True))
     n_cam = res["messages"]["/camera/color"]
     n_us = res["messages"]["/us/image"]
@@ -93,8 +93,8 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
         "file_mb": round(size / 1e6, 2),
         "mb_per_s": round(size / 1e6 / seconds, 2),
         "ms_per_camera_frame_all_in": round(wall / max(n_cam, 1) * 1e3, 2),
-        "render_ours_ms": round(ours_ms, 2),
-        "render_naive_ms": round(naive_ms, 2),
+        "render_ours_cpu_ms": round(ours_ms, 2),
+        "render_naive_cpu_ms": round(naive_ms, 2),
         "render_speedup": round(naive_ms / max(ours_ms, 1e-9), 3),
         "render_depth_identical": same,
     }
