@@ -16,7 +16,7 @@ import numpy as np
 from scipy import ndimage
 
 from mlrecon.calib.fcal import calibrate_spatial, images_mf, relative_transform
-from mlrecon.calib.temporal import estimate_lag, line_position_signal, principal_motion_signal
+from mlrecon.calib.temporal import lag_from_poses, line_position_signal
 from mlrecon.calib.wire_segmentation import SegmentationParams, disk, morphological_filter
 from mlrecon.io.plus_config import read_config
 from mlrecon.io.plus_sequence import read_sequence
@@ -24,6 +24,8 @@ from mlrecon.io.plus_sequence import read_sequence
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "plus"
 PLUS_VALIDATION_MEAN_MM = 0.539932
 PLUS_TRACKER_LAG_S = -0.0648266
+#: ClipRectangleOrigin/Size of <vtkTemporalCalibrationAlgo> in PlusDeviceSet_fCal_Sim_TemporalCalibration.xml.
+TEMPORAL_CLIP = (27, 27, 766, 562)
 PLUS_MATRIX = np.array(
     [
         [-0.000519165, 0.0744587, 0.000837223, 11.2137],
@@ -81,16 +83,19 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     }
     v = read_sequence(DATA / "WaterTankBottomTranslationVideoBuffer.igs.mha")
     tr = read_sequence(DATA / "WaterTankBottomTranslationTrackerBuffer.igs.mha")
-    ft, fv = line_position_signal(images_mf(v), v.timestamps)
     m, ok = relative_transform(tr, "Probe", "Reference")
     ts = tr.timestamps
-    sel = ok & (ts >= ft.min() - 2.0) & (ts <= ft.max() + 2.0)
-    lag = estimate_lag(ft, fv, ts[sel], principal_motion_signal(m[sel, :3, 3]))
-    out["temporal"] = {
-        "lag_s": lag.lag_s,
-        "plus_lag_s": PLUS_TRACKER_LAG_S,
-        "error_ms": 1e3 * (lag.lag_s - PLUS_TRACKER_LAG_S),
-    }
+    temporal: dict[str, Any] = {"plus_lag_s": PLUS_TRACKER_LAG_S}
+    # Whole frame (PLUS's regression test) and the config's <vtkTemporalCalibrationAlgo> rectangle.
+    for clip_name, clip in (("whole_frame", None), ("config_clip", TEMPORAL_CLIP)):
+        ft, fv = line_position_signal(images_mf(v), v.timestamps, clip)
+        for mode, plus, max_lag in (("default", False, 2.0), ("plus_compatible", True, 0.5)):
+            lag = lag_from_poses(ft, fv, ts[ok], m[ok, :3, 3], max_lag, 0.001, plus)
+            temporal[f"{clip_name}_{mode}"] = {
+                "lag_s": lag.lag_s,
+                "error_ms": 1e3 * (lag.lag_s - PLUS_TRACKER_LAG_S),
+            }
+    out["temporal"] = temporal
     if not quick:
         val = read_sequence(DATA / "fCal_Test_Validation_3NWires_fCal2.0.igs.mha")
         t0 = time.perf_counter()

@@ -9,13 +9,25 @@ import numpy as np
 import pytest
 from conftest import plus_file
 
-from mlrecon.calib.temporal import estimate_lag, line_position, principal_motion_signal, scanline_peak
+from mlrecon.calib.fcal import images_mf, relative_transform
+from mlrecon.calib.temporal import (
+    estimate_lag,
+    fit_line_ransac,
+    lag_from_poses,
+    line_position,
+    line_position_signal,
+    principal_motion_signal,
+    scanline_peak,
+)
 from mlrecon.cli import main
+from mlrecon.cli.calibrate_temporal import plus_temporal_settings
 from mlrecon.errors import UserError
 from mlrecon.io.mcap_io import Recorder
+from mlrecon.io.plus_sequence import read_sequence
 from mlrecon.runtime.messages import Image, Pose
 
 PLUS_TRACKER_LAG_S = -0.0648266
+PLUS_CALIBRATION_ERROR = 25.0423  # TemporalCalibrationResultsBaseline.xml; PLUS's test allows +-1.0
 
 
 def motion(t: np.ndarray) -> np.ndarray:
@@ -39,9 +51,29 @@ def test_scanline_peak_and_line_position() -> None:
     p[30:36] = 90  # larger area wins
     assert scanline_peak(p) == pytest.approx(32.5)
     assert scanline_peak(np.zeros(5)) is None
+    # PLUS's rules: a peak still open at the end of the scanline does not count; pixels equal to the
+    # threshold neither extend nor close a peak (the centre of gravity stops at them).
+    q = np.zeros(40)
+    q[5:8] = 60
+    q[30:40] = 100
+    assert scanline_peak(q) == pytest.approx(6.0)
+    r = np.zeros(30)
+    r[10:13] = [80, 100, 50]
+    r[13:15] = 90
+    assert scanline_peak(r) == pytest.approx((10 * 80 + 11 * 100) / 180)
     for row in (20.0, 47.3, 71.8):
         assert line_position(line_frame(row)) == pytest.approx(row, abs=0.3)
     assert line_position(np.zeros((40, 40), np.uint8)) is None
+
+
+def test_ransac_line_ignores_outliers() -> None:
+    x = np.arange(0, 400, 10.0)
+    y = 100 + 0.1 * x
+    y[[3, 17, 30]] += [40, -25, 60]  # reverberations / speckle peaks
+    centre, direction = fit_line_ransac(np.stack([x, y], axis=1))  # type: ignore[misc]
+    assert direction[0] > 0 and direction[1] / direction[0] == pytest.approx(0.1, abs=1e-9)
+    assert centre[1] - 0.1 * centre[0] == pytest.approx(100, abs=1e-9)
+    assert fit_line_ransac(np.zeros((1, 2))) is None
 
 
 def test_principal_motion_is_the_main_axis() -> None:
@@ -75,10 +107,40 @@ def test_estimate_lag_bad_signals() -> None:
 def test_water_tank_against_plus(plus_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     fixed = plus_file("WaterTankBottomTranslationVideoBuffer.igs.mha")
     moving = plus_file("WaterTankBottomTranslationTrackerBuffer.igs.mha")
-    assert main(["calibrate", "temporal", "--fixed", str(fixed), "--moving", str(moving), "--json"]) == 0
+    config = plus_file("PlusDeviceSet_fCal_Sim_TemporalCalibration.xml")
+    args = ["calibrate", "temporal", "--fixed", str(fixed), "--moving", str(moving), "--json"]
+    assert main([*args, "--plus-config", str(config)]) == 0
     r = json.loads(capsys.readouterr().out)
     assert abs(r["lag_s"] - PLUS_TRACKER_LAG_S) <= 0.002
     assert r["us_lag_s"] == -r["lag_s"] and r["fixed_frames_with_line"] == 201
+    # The temporal algorithm's own rectangle, not <Segmentation>'s N-wire one (215 41 368 510).
+    assert r["clip"] == [27, 27, 766, 562] and r["max_lag_s"] == 2.0
+
+
+def test_water_tank_variants_agree_with_plus(plus_dir: Path) -> None:
+    """Whole frame and the config's rectangle, default and PLUS-exact alignment: all within 2 ms of PLUS."""
+    v = read_sequence(plus_file("WaterTankBottomTranslationVideoBuffer.igs.mha"))
+    tr = read_sequence(plus_file("WaterTankBottomTranslationTrackerBuffer.igs.mha"))
+    clip, config_lag = plus_temporal_settings(
+        str(plus_file("PlusDeviceSet_fCal_Sim_TemporalCalibration.xml"))
+    )
+    assert clip == (27, 27, 766, 562) and config_lag is None
+    m, ok = relative_transform(tr, "Probe", "Reference")
+    pt, pos = tr.timestamps[ok], m[ok, :3, 3]
+    frames = images_mf(v)
+    for c in (None, clip):
+        ft, fv = line_position_signal(frames, v.timestamps, c)
+        assert len(ft) == 201
+        exact = lag_from_poses(ft, fv, pt, pos, 0.5, 0.001, plus_compatible=True)
+        # PLUS's definition reproduces its TrackerLagSec to the printed digits and its CalibrationError
+        # within its own regression tolerance.
+        assert exact.lag_s == pytest.approx(PLUS_TRACKER_LAG_S, abs=1e-6)
+        assert exact.rms_error == pytest.approx(PLUS_CALIBRATION_ERROR, abs=1.0)
+        for max_lag in (0.5, 2.0):
+            r = lag_from_poses(ft, fv, pt, pos, max_lag, 0.001)
+            assert abs(r.lag_s - PLUS_TRACKER_LAG_S) <= 0.002 and r.correlation > 0.95
+    # PLUS's shrunk-and-clamped moving range breaks for long searches; the default does not.
+    assert abs(lag_from_poses(ft, fv, pt, pos, 2.0, 0.001, True).lag_s - PLUS_TRACKER_LAG_S) > 0.1
 
 
 def _write_recording(path: Path, us_lag: float, seconds: float = 12.0) -> None:

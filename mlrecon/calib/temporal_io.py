@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from mlrecon.calib.fcal import images_mf, relative_transform
-from mlrecon.calib.temporal import line_position_signal, principal_motion_signal
+from mlrecon.calib.temporal import line_position_signal
 from mlrecon.errors import UserError
 from mlrecon.io.mcap_io import read, read_raw
 from mlrecon.io.plus_sequence import read_sequence
@@ -63,23 +63,13 @@ def fixed_signal(
     return ft, fv, len(seq)
 
 
-def _window(times: np.ndarray, window: tuple[float, float] | None) -> np.ndarray:
-    if window is None:
-        return np.ones(len(times), bool)
-    return (times >= window[0]) & (times <= window[1])
-
-
-def moving_signal(
-    path: str | Path,
-    channel: str | None = None,
-    transform: str = "ProbeToReference",
-    window: tuple[float, float] | None = None,
+def moving_positions(
+    path: str | Path, channel: str | None = None, transform: str = "ProbeToReference"
 ) -> tuple[np.ndarray, np.ndarray, str]:
-    """Principal-motion signal ``(times s, values, source name)`` of a pose recording or tracker sequence.
+    """Probe positions of a pose recording or tracker sequence: ``(times (m,) s, positions (m, 3), source)``.
 
-    Only samples inside ``window`` (s) are used, so that the principal axis is that of the motion during
-    the fixed recording (as PLUS restricts it to the common time range). Values are in the poses' unit
-    (metres for MCAP, mm for PLUS); normalisation makes that irrelevant.
+    Only valid poses are returned. Positions are in the poses' unit (metres for MCAP, mm for PLUS);
+    the lag search normalises the signals, so the unit does not matter.
     """
     p = Path(path)
     if is_mcap(p):
@@ -95,14 +85,11 @@ def moving_signal(
             if isinstance(payload, Pose) and payload.valid:
                 times.append(t / 1e9)
                 pos.append(np.asarray(payload.T)[:3, 3])
-        tt, pp = np.array(times), np.array(pos).reshape(-1, 3)
-        sel = _window(tt, window)
-        if sel.sum() < 4:
+        if len(times) < 4:
             raise UserError(
-                f"{p}: channel {chosen} has {int(sel.sum())} valid Pose messages in the fixed signal's time "
-                "range, at least 4 are needed"
+                f"{p}: channel {chosen} has {len(times)} valid Pose messages, at least 4 are needed"
             )
-        return tt[sel], principal_motion_signal(pp[sel]), chosen
+        return np.array(times), np.array(pos).reshape(-1, 3), chosen
     seq = read_sequence(p)
     frm, sep, to = transform.removesuffix("Transform").partition("To")
     if not sep:
@@ -110,10 +97,6 @@ def moving_signal(
     m, ok = relative_transform(seq, frm, to)
     ts = seq.timestamps
     ok = ok & np.isfinite(ts)
-    ok &= _window(np.nan_to_num(ts, nan=-np.inf), window)
     if ok.sum() < 4:
-        raise UserError(
-            f"{p}: {transform} is valid in only {int(ok.sum())} frames within the fixed signal's time range, "
-            "at least 4 are needed"
-        )
-    return ts[ok], principal_motion_signal(m[ok, :3, 3]), transform
+        raise UserError(f"{p}: {transform} is valid in only {int(ok.sum())} frames, at least 4 are needed")
+    return ts[ok], m[ok, :3, 3], transform

@@ -22,7 +22,7 @@ from mlrecon.calib.calibration_file import load_calibration, mm_to_m
 from mlrecon.calib.nwire import NWireGeometry
 from mlrecon.calib.pattern_match import match_pattern
 from mlrecon.calib.recording_input import poses_at
-from mlrecon.calib.temporal import estimate_lag, line_position_signal, principal_motion_signal
+from mlrecon.calib.temporal import lag_from_poses, line_position_signal
 from mlrecon.calib.wire_segmentation import SegmentationParams, find_dots
 from mlrecon.errors import UserError
 from mlrecon.io.plus_config import read_config
@@ -219,7 +219,7 @@ class TemporalCalibrationStage(Stage):
     }
     params = {
         "max_lag_s": Param(float, 2.0, "largest |lag| searched, seconds", min=0.001, max=60.0),
-        "resolution_s": Param(float, 0.001, "resampling and fine search step, seconds", min=1e-5, max=0.1),
+        "resolution_s": Param(float, 0.001, "fine search step, seconds", min=1e-5, max=0.1),
         "clip": Param(list, [], "line-search rectangle [x, y, w, h] in pixels; empty: whole frame"),
         "spatial_file": Param(
             str, "", "calibration file whose image-to-probe to publish with the lag", path=True
@@ -262,18 +262,8 @@ class TemporalCalibrationStage(Stage):
             return ()
         ft, fv = line_position_signal(np.stack(self.images), np.array(self.image_t), self.clip)  # type: ignore[arg-type]
         mt, pos = np.array(self.pose_t), np.array(self.pos)
-        if len(ft) >= 4:
-            sel = (mt >= ft.min() - self.config["max_lag_s"]) & (mt <= ft.max() + self.config["max_lag_s"])
-            mt, pos = mt[sel], pos[sel]
         try:
-            r = estimate_lag(
-                ft,
-                fv,
-                mt,
-                principal_motion_signal(pos),
-                self.config["max_lag_s"],
-                self.config["resolution_s"],
-            )
+            r = lag_from_poses(ft, fv, mt, pos, self.config["max_lag_s"], self.config["resolution_s"])
         except UserError as e:
             self.context.log(f"stage {self.name!r}: temporal calibration failed: {e}")
             return ()
