@@ -111,9 +111,10 @@ def test_schemas_carry_full_descriptor_sets_and_foxglove_names(tmp_path: Path) -
     assert all(c.message_encoding == "protobuf" for c in summary.channels.values())
 
 
-def test_mcap_library_reads_our_files_with_crcs(tmp_path: Path) -> None:
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_mcap_library_reads_our_files_with_crcs(tmp_path: Path, compression: str) -> None:
     path = tmp_path / "lib.mcap"
-    with mcap_io.Recorder(path, chunk_size=2000, compression="lz4") as rec:
+    with mcap_io.Recorder(path, chunk_size=2000, compression=compression) as rec:
         for i in range(300):
             rec.write("/a", i * 1000, m.Scalar(float(i)))
             rec.write("/b", i * 1000 + 1, m.Text(str(i)))
@@ -125,6 +126,39 @@ def test_mcap_library_reads_our_files_with_crcs(tmp_path: Path) -> None:
     assert len(got) == 600 and got[0] == ("/a", 0) and got[-1] == ("/b", 299_001)
     assert stats.message_count == 600 and stats.chunk_count > 1
     assert mcap_io.read_metadata(path) == {"info": {"k": "v"}}
+    # integrity: zstd frames carry their XXH64 checksum (chunk CRC 0 = not computed), lz4 and plain chunks
+    # the CRC32 of their records, which the library checks
+    crcs = {(c.compression, c.uncompressed_crc != 0) for c in _chunks(path)}
+    assert crcs == ({("zstd", False)} if compression == "zstd" else {(compression.replace("none", ""), True)})
+
+
+def _chunks(path: Path) -> list[object]:
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    with open(path, "rb") as f:
+        return [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_background_writer_gives_the_bytes_of_inline_writing(tmp_path: Path, compression: str) -> None:
+    rng = np.random.default_rng(4)
+    frames = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(40)]
+
+    def write(p: Path, background: bool) -> bytes:
+        with mcap_io.Recorder(
+            p, compression=compression, chunk_size=20_000, flush_interval_s=None, background=background
+        ) as rec:
+            for i, f in enumerate(frames):
+                rec.write("/camera/color", i * 33_333_333, m.Image(f, "rgb8", "camera"))
+                if i == 20:
+                    rec.add_metadata("mid", {"i": str(i)})
+                    rec.flush()
+        return p.read_bytes()
+
+    a, b = write(tmp_path / "bg.mcap", True), write(tmp_path / "inline.mcap", False)
+    assert a == b and len(_chunks(tmp_path / "bg.mcap")) > 5
+    assert mcap_io.read_metadata(tmp_path / "bg.mcap") == {"mid": {"i": "20"}}
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
@@ -273,9 +307,12 @@ class _FullDisk(io.BytesIO):
         return super().write(data)
 
 
-def test_write_error_stops_the_recording_with_one_sentence_and_leaves_it_recoverable(tmp_path: Path) -> None:
+@pytest.mark.parametrize("background", [True, False])
+def test_write_error_stops_the_recording_with_one_sentence_and_leaves_it_recoverable(
+    tmp_path: Path, background: bool
+) -> None:
     stream = _FullDisk(20_000)
-    rec = mcap_io.Recorder(stream, chunk_size=2_000, flush_interval_s=None)
+    rec = mcap_io.Recorder(stream, chunk_size=2_000, flush_interval_s=None, background=background)
     with pytest.raises(mcap_io.RecordingError, match="No space left on device") as e:
         for i in range(10_000):
             rec.write("/x", i, m.Image(np.full((16, 16), i % 256, np.uint8)))
@@ -290,6 +327,15 @@ def test_write_error_stops_the_recording_with_one_sentence_and_leaves_it_recover
     assert [t for _, t, _ in got] == list(range(len(got)))
     with pytest.raises(UserError, match="cannot create the recording"):
         mcap_io.Recorder(tmp_path)  # a folder
+
+
+def test_write_error_in_the_last_chunk_is_raised_by_close() -> None:
+    rec = mcap_io.Recorder(_FullDisk(3_000), flush_interval_s=None)
+    noise = np.random.default_rng(0).integers(0, 256, (64, 64), dtype=np.uint8)
+    rec.write("/x", 0, m.Image(noise))  # 4 kB that do not compress: stays in the open chunk
+    with pytest.raises(mcap_io.RecordingError, match="No space left on device"):
+        rec.close()
+    rec.close()  # said once
 
 
 def quiet_read_all(path: Path) -> list[tuple[str, int, object]]:

@@ -16,8 +16,11 @@ scan, damaged chunks are skipped with a :class:`~mlrecon.io.mcap_recover.Recordi
 
 from __future__ import annotations
 
+import atexit
 import os
+import queue
 import struct
+import sys
 import threading
 import time
 import weakref
@@ -124,6 +127,211 @@ class _OpenChunk:
         self.count += 1
 
 
+class _ByteSink:
+    """The output stream and all that depends on byte order: offsets, chunk and metadata indexes.
+
+    Jobs (raw records, chunks to compress, flush barriers) are done strictly in submission order, on a
+    background thread ("mcap-writer") when ``background`` is true, else inline. zstd, lz4, ``zlib.crc32``
+    and file writes release the GIL, so in the background a chunk is compressed on another core while
+    the caller decodes and schedules the next messages. The queue holds at most ``depth`` jobs, which
+    bounds both memory and how long a closed chunk waits before it reaches the OS.
+
+    A write error does not raise here: it is kept in :attr:`error` (the first one) and every later job
+    is dropped; the :class:`Recorder` turns it into one :class:`RecordingError`.
+
+    The thread holds this object, never the Recorder, so a dropped Recorder can still be collected.
+    """
+
+    def __init__(
+        self,
+        stream: IO[bytes],
+        own: bool,
+        compression: str,
+        level: int,
+        fsync: bool,
+        background: bool,
+        depth: int = 2,
+    ) -> None:
+        self.stream = stream
+        self.own = own
+        self.compression = compression
+        self.zstd = (
+            zstandard.ZstdCompressor(level=level, write_checksum=True) if compression == "zstd" else None
+        )
+        self.fsync = fsync
+        self.pos = 0  # bytes written so far (offsets for the indexes)
+        self.chunk_indexes: list[ChunkIndex] = []
+        self.metadata_indexes: list[MetadataIndex] = []
+        self.error: OSError | None = None
+        self._queue: queue.Queue[Any] | None = None
+        self._thread: threading.Thread | None = None
+        if background:
+            self._queue = queue.Queue(maxsize=max(1, depth))
+            self._thread = threading.Thread(target=self._work, name="mcap-writer", daemon=True)
+            self._thread.start()
+
+    # -- submission (caller side) -------------------------------------------------------------------------
+    def put(self, job: Any) -> None:
+        """Queue one job: ``bytes`` (records written as they are), ``_OpenChunk``, ``_Meta`` or ``_Push``."""
+        if self._queue is None:
+            self._do(job)
+        else:
+            self._queue.put(job)
+
+    def push(self) -> None:
+        """Wait until every job so far is written and the stream flushed (fsynced with ``fsync``)."""
+        done = threading.Event()
+        self.put(_Push(done))
+        done.wait()
+
+    def stop(self) -> None:
+        """Finish the queued jobs and end the thread; later jobs run inline (the summary, at close)."""
+        th, q = self._thread, self._queue
+        self._thread = self._queue = None
+        if th is None or q is None:
+            return
+        if th.is_alive() and not sys.is_finalizing():
+            q.put(_STOP)
+            th.join()
+        while True:  # a thread that cannot run any more (interpreter shutdown): do what it left inline
+            try:
+                job = q.get_nowait()
+            except queue.Empty:
+                break
+            if job is not _STOP:
+                self._do(job)
+
+    # -- the writer ---------------------------------------------------------------------------------------
+    def _work(self) -> None:
+        q = self._queue
+        assert q is not None
+        while True:
+            job = q.get()
+            if job is _STOP:
+                return
+            self._do(job)
+
+    def _do(self, job: Any) -> None:
+        if isinstance(job, _Push):
+            if self.error is None:
+                try:
+                    self._flush()
+                except OSError as e:
+                    self._failed(e)
+            job.done.set()
+            return
+        if self.error is not None:
+            return  # stopped: drop whatever comes after the failure
+        try:
+            if isinstance(job, _OpenChunk):
+                self._write_chunk(job)
+                self._flush()
+            elif isinstance(job, _Meta):
+                self.metadata_indexes.append(
+                    MetadataIndex(offset=self.pos, length=len(job.raw), name=job.name)
+                )
+                self._emit(job.raw)
+            else:
+                self._emit(job)
+        except OSError as e:
+            self._failed(e)
+
+    def _failed(self, e: OSError) -> None:
+        self.error = e
+        if self.own:
+            try:
+                self.stream.close()
+            except OSError:
+                pass
+
+    def _emit(self, data: bytes | memoryview) -> None:
+        self.stream.write(data)
+        self.pos += len(data)
+
+    def _flush(self) -> None:
+        self.stream.flush()
+        if self.fsync and hasattr(self.stream, "fileno"):
+            os.fsync(self.stream.fileno())
+
+    def _write_chunk(self, c: _OpenChunk) -> None:
+        # Compress part by part: no joined copy of the chunk is ever made. zstd frames carry their own
+        # XXH64 content checksum, checked by every zstd decoder: the chunk CRC is then 0 ("not computed",
+        # MCAP spec), which saves a CRC32 pass. lz4 and uncompressed chunks carry the CRC32 (faster than
+        # lz4's XXH32 frame checksum, and what MCAP readers check).
+        usize = c.size
+        crc = 0
+        if self.compression == "zstd":
+            assert self.zstd is not None
+            cobj = self.zstd.compressobj(size=usize)
+            payload = [cobj.compress(part) for part in c.parts]
+            payload.append(cobj.flush())
+            comp_name = "zstd"
+        else:
+            for part in c.parts:
+                crc = zlib.crc32(part, crc)
+            if self.compression == "lz4":
+                lzc = lz4.frame.LZ4FrameCompressor()
+                payload = [lzc.begin(usize)] + [lzc.compress(part) for part in c.parts] + [lzc.flush()]
+                comp_name = "lz4"
+            else:
+                payload, comp_name = c.parts, ""
+        psize = sum(len(p) for p in payload)
+        # The chunk record written field by field (the bytes of mcap.records.Chunk.write).
+        comp = comp_name.encode()
+        length = 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + psize
+        head = struct.pack("<BQQQQI", 0x06, length, c.start_ns, c.end_ns, usize, crc)
+        head += struct.pack("<I", len(comp)) + comp + struct.pack("<Q", psize)
+        chunk_offset = self.pos
+        self._emit(head)
+        for piece in payload:
+            if piece:
+                self._emit(piece)
+        chunk_length = len(head) + psize
+        index_start = self.pos
+        offsets: dict[int, int] = {}
+        rb = RecordBuilder()
+        for cid in sorted(c.index):
+            offsets[cid] = index_start + rb.count
+            MessageIndex(channel_id=cid, records=c.index[cid]).write(rb)
+        index_bytes = rb.end()
+        self._emit(index_bytes)
+        self.chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=c.start_ns,
+                message_end_time=c.end_ns,
+                chunk_start_offset=chunk_offset,
+                chunk_length=chunk_length,
+                message_index_offsets=offsets,
+                message_index_length=len(index_bytes),
+                compression=comp_name,
+                compressed_size=psize,
+                uncompressed_size=usize,
+            )
+        )
+
+
+class _Meta:
+    """A metadata record to write (its index entry needs the offset it lands at)."""
+
+    __slots__ = ("name", "raw")
+
+    def __init__(self, name: str, raw: bytes) -> None:
+        self.name = name
+        self.raw = raw
+
+
+class _Push:
+    """A barrier: flush the stream once everything before it is written, then set ``done``."""
+
+    __slots__ = ("done",)
+
+    def __init__(self, done: threading.Event) -> None:
+        self.done = done
+
+
+_STOP = object()
+
+
 class Recorder:
     """Write typed payloads to an MCAP file.
 
@@ -146,10 +354,15 @@ class Recorder:
         zstd compression level (1 is fast enough for 640x480 RGB-D at 30 Hz on one core).
     fsync : bool
         Also ``os.fsync`` after each chunk (survives an OS crash, costs a disk round trip per chunk).
+    background : bool
+        Compress and write closed chunks on a background thread (at most two queued), overlapping the
+        caller's work; ``False`` does it inline in the call that closes the chunk. The bytes are the same.
 
     Notes
     -----
-    Thread-safe: every method takes one lock, which the flush timer also takes.
+    Thread-safe: every method takes one lock, which the flush timer also takes. With ``background`` a
+    write error (disk full) is raised by the next call after it happened, by :meth:`flush` or by
+    :meth:`close`; the file keeps every chunk written before it.
     """
 
     def __init__(
@@ -163,35 +376,32 @@ class Recorder:
         profile: str = "",
         level: int = 1,
         fsync: bool = False,
+        background: bool = True,
     ) -> None:
         if compression not in _COMPRESSION:
             raise UserError(f"compression {compression!r} is not one of {', '.join(_COMPRESSION)}")
         self._broken = ""
+        self._closed = False
         self._stop = threading.Event()
-        self._own = not hasattr(path, "write")
-        if self._own:
+        self._timer: threading.Thread | None = None
+        own = not hasattr(path, "write")
+        if own:
             target = Path(path)  # type: ignore[arg-type]
             if not target.parent.is_dir():
                 raise UserError(f"{target}: folder {target.parent} does not exist")
             self.path: Path | None = target
             try:
-                self._stream: IO[bytes] = open(target, "wb")  # noqa: SIM115 (closed in close())
+                stream: IO[bytes] = open(target, "wb")  # noqa: SIM115 (closed by the sink)
             except OSError as e:
                 raise UserError(f"{target}: cannot create the recording ({e.strerror or e})") from None
         else:
             self.path = None
-            self._stream = path  # type: ignore[assignment]
+            stream = path  # type: ignore[assignment]
         self._compression = compression
-        # Frame checksums (XXH64 / XXH32, several GB/s) let readers skip the slower chunk CRC32 check.
-        self._zstd = (
-            zstandard.ZstdCompressor(level=level, write_checksum=True) if compression == "zstd" else None
-        )
         self._chunk_size = int(chunk_size)
         self._span_ns = None if chunk_span_s is None else int(chunk_span_s * 1e9)
         self._flush_interval = flush_interval_s
-        self._fsync = fsync
         self._lock = threading.RLock()
-        self._pos = 0  # bytes written so far (offsets for the indexes)
         self._schemas: dict[str, int] = {}
         self._schema_records: list[Schema] = []
         self._channels: dict[str, tuple[int, str]] = {}
@@ -199,18 +409,15 @@ class Recorder:
         self._seq: dict[str, int] = {}
         self._counts: dict[int, int] = {}
         self._chunk = _OpenChunk()
-        self._chunk_indexes: list[ChunkIndex] = []
-        self._metadata_indexes: list[MetadataIndex] = []
         self._message_count = 0
         self._start_ns: int | None = None
         self._end_ns = 0
-        self._closed = False
-        self._emit(MAGIC)
         rb = RecordBuilder()
         Header(profile=profile, library="mlrecon").write(rb)
-        self._emit(rb.end())
-        self._push()
-        self._timer: threading.Thread | None = None
+        self._sink = _ByteSink(stream, own, compression, level, fsync, background)
+        self._sink.put(MAGIC + rb.end())
+        self._sink.push()
+        self._raise_if_failed()
         if flush_interval_s is not None and flush_interval_s > 0:
             self._timer = threading.Thread(
                 target=_flush_loop,
@@ -219,17 +426,14 @@ class Recorder:
                 daemon=True,
             )
             self._timer.start()
+        _OPEN.add(self)
 
     # -----------------------------------------------------------------------------------------------------
-    def _emit(self, data: bytes) -> None:
-        try:
-            self._stream.write(data)
-        except OSError as e:
-            self._fail(e)
-        self._pos += len(data)
-
-    def _fail(self, e: OSError) -> None:
-        """Stop recording after a write error: keep the file as it is (recoverable) and say so once."""
+    def _raise_if_failed(self) -> None:
+        """Turn the sink's first write error into one RecordingError (raised once; later calls re-raise)."""
+        e = self._sink.error
+        if e is None or self._broken:
+            return
         where = self.path or "the output stream"
         self._broken = (
             f"{where}: recording stopped, writing failed ({e.strerror or e}); the file keeps every "
@@ -237,11 +441,6 @@ class Recorder:
         )
         self._closed = True
         self._stop.set()
-        if self._own:
-            try:
-                self._stream.close()
-            except OSError:
-                pass
         raise RecordingError(self._broken) from None
 
     def _tick(self) -> bool:
@@ -256,18 +455,10 @@ class Recorder:
                 and time.monotonic() - c.opened_at >= self._flush_interval
             ):
                 self._finish_chunk()
-                self._push()
             return True
 
-    def _push(self) -> None:
-        try:
-            self._stream.flush()
-            if self._fsync and hasattr(self._stream, "fileno"):
-                os.fsync(self._stream.fileno())
-        except OSError as e:
-            self._fail(e)
-
     def _check_open(self) -> None:
+        self._raise_if_failed()
         if self._broken:
             raise RecordingError(self._broken)
         if self._closed:
@@ -298,7 +489,7 @@ class Recorder:
                 self._schemas[schema_name] = sid
                 rb = RecordBuilder()
                 schema.write(rb)
-                self._emit(rb.end())
+                self._sink.put(rb.end())
             cid = len(self._channel_records) + 1
             channel = Channel(
                 id=cid,
@@ -310,7 +501,9 @@ class Recorder:
             self._channel_records.append(channel)
             rb = RecordBuilder()
             channel.write(rb)
-            self._emit(rb.end())
+            # queued ahead of the chunk that first uses it: a damaged chunk never hides a channel
+            self._sink.put(rb.end())
+            self._raise_if_failed()
             self._channels[topic] = (cid, schema_name)
             self._seq[topic] = 0
             self._counts[cid] = 0
@@ -335,7 +528,6 @@ class Recorder:
                 and (t - c.start_ns >= self._span_ns or c.end_ns - t >= self._span_ns)
             ):
                 self._finish_chunk()
-                self._push()
                 c = self._chunk
             seq = self._seq[topic]
             self._seq[topic] = seq + 1
@@ -344,68 +536,19 @@ class Recorder:
             self._message_count += 1
             self._start_ns = t if self._start_ns is None else min(self._start_ns, t)
             self._end_ns = max(self._end_ns, t)
-            if c.size >= self._chunk_size:
+            if c.size >= self._chunk_size or (
+                self._flush_interval is not None and time.monotonic() - c.opened_at >= self._flush_interval
+            ):
                 self._finish_chunk()
-                self._push()
-            elif self._flush_interval is not None and time.monotonic() - c.opened_at >= self._flush_interval:
-                self._finish_chunk()
-                self._push()
 
     def _finish_chunk(self) -> None:
+        """Hand the open chunk to the sink (compressed and written there) and open a new one."""
         c = self._chunk
         if c.count == 0:
             return
-        # Compress and checksum part by part: no joined copy of the chunk is ever made.
-        usize = c.size
-        crc = 0
-        for part in c.parts:
-            crc = zlib.crc32(part, crc)
-        if self._compression == "zstd":
-            assert self._zstd is not None
-            cobj = self._zstd.compressobj(size=usize)
-            payload = [cobj.compress(part) for part in c.parts]
-            payload.append(cobj.flush())
-            comp_name = "zstd"
-        elif self._compression == "lz4":
-            lzc = lz4.frame.LZ4FrameCompressor(content_checksum=True)
-            payload = [lzc.begin(usize)] + [lzc.compress(part) for part in c.parts] + [lzc.flush()]
-            comp_name = "lz4"
-        else:
-            payload, comp_name = c.parts, ""
-        psize = sum(len(p) for p in payload)
-        # The chunk record written field by field (the bytes of mcap.records.Chunk.write).
-        comp = comp_name.encode()
-        length = 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + psize
-        head = struct.pack("<BQQQQI", 0x06, length, c.start_ns, c.end_ns, usize, crc)
-        head += struct.pack("<I", len(comp)) + comp + struct.pack("<Q", psize)
-        chunk_offset = self._pos
-        self._emit(head)
-        for piece in payload:
-            if piece:
-                self._emit(piece)
-        chunk_length = len(head) + psize
-        index_start = self._pos
-        offsets: dict[int, int] = {}
-        rb = RecordBuilder()
-        for cid in sorted(c.index):
-            offsets[cid] = index_start + rb.count
-            MessageIndex(channel_id=cid, records=c.index[cid]).write(rb)
-        index_bytes = rb.end()
-        self._emit(index_bytes)
-        self._chunk_indexes.append(
-            ChunkIndex(
-                message_start_time=c.start_ns,
-                message_end_time=c.end_ns,
-                chunk_start_offset=chunk_offset,
-                chunk_length=chunk_length,
-                message_index_offsets=offsets,
-                message_index_length=len(index_bytes),
-                compression=comp_name,
-                compressed_size=psize,
-                uncompressed_size=usize,
-            )
-        )
         self._chunk = _OpenChunk()
+        self._sink.put(c)
+        self._raise_if_failed()
 
     def flush(self) -> None:
         """Close the open chunk and push it to the OS (what a crash after this point cannot lose)."""
@@ -413,7 +556,8 @@ class Recorder:
             if self._closed:
                 return
             self._finish_chunk()
-            self._push()
+            self._sink.push()
+            self._raise_if_failed()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Write a metadata record (string keys and values) now, outside any chunk."""
@@ -421,66 +565,81 @@ class Recorder:
             self._check_open()
             rb = RecordBuilder()
             Metadata(name=name, metadata={str(k): str(v) for k, v in data.items()}).write(rb)
-            raw = rb.end()
-            self._metadata_indexes.append(MetadataIndex(offset=self._pos, length=len(raw), name=name))
-            self._emit(raw)
+            self._sink.put(_Meta(name, rb.end()))
+            self._raise_if_failed()
 
     def close(self) -> None:
-        """Write the last chunk, the summary (schemas, channels, statistics, indexes) and the footer."""
+        """Write the last chunk, the summary (schemas, channels, statistics, indexes) and the footer.
+
+        Raises
+        ------
+        RecordingError
+            If writing failed and no earlier call has said so.
+        """
         with self._lock:
+            _OPEN.discard(self)
             if self._closed:
+                self._sink.stop()
                 return
-            self._finish_chunk()
-            self._closed = True
             self._stop.set()
-            rb = RecordBuilder()
-            DataEnd(data_section_crc=0).write(rb)
-            self._emit(rb.end())
-            summary_start = self._pos
-            srb = RecordBuilder()
-            groups: list[tuple[int, int, int]] = []
-
-            def group(opcode: int, records: Iterable[Any]) -> None:
-                start = srb.count
-                for r in records:
-                    r.write(srb)
-                groups.append((opcode, summary_start + start, srb.count - start))
-
-            group(0x03, self._schema_records)
-            group(0x04, self._channel_records)
-            stats = Statistics(
-                message_count=self._message_count,
-                schema_count=len(self._schema_records),
-                channel_count=len(self._channel_records),
-                attachment_count=0,
-                metadata_count=len(self._metadata_indexes),
-                chunk_count=len(self._chunk_indexes),
-                message_start_time=self._start_ns or 0,
-                message_end_time=self._end_ns,
-                channel_message_counts=dict(self._counts),
-            )
-            group(0x0B, [stats])
-            group(0x08, self._chunk_indexes)
-            group(0x0D, self._metadata_indexes)
-            offsets_start = summary_start + srb.count
-            for opcode, start, length in groups:
-                SummaryOffset(group_opcode=opcode, group_start=start, group_length=length).write(srb)
-            summary = srb.end()
-            crc = zlib.crc32(
-                struct.pack("<BQQQ", 0x02, 20, summary_start, offsets_start), zlib.crc32(summary)
-            )
-            self._emit(summary)
-            frb = RecordBuilder()
-            Footer(summary_start=summary_start, summary_offset_start=offsets_start, summary_crc=crc).write(
-                frb
-            )
-            self._emit(frb.end())
-            self._emit(MAGIC)
-            self._push()
-            if self._own:
-                self._stream.close()
+            if self._chunk.count:
+                c, self._chunk = self._chunk, _OpenChunk()
+                self._sink.put(c)
+            self._sink.stop()  # every chunk written: the indexes and offsets are final
+            self._closed = True
+            sink = self._sink
+            if sink.error is None:
+                sink.put(self._summary_bytes())
+                sink.put(_Push(threading.Event()))
+            if sink.own and sink.error is None:
+                try:
+                    sink.stream.close()
+                except OSError as e:
+                    sink._failed(e)
+            self._raise_if_failed()
         if self._timer is not None and self._timer is not threading.current_thread():
             self._timer.join(timeout=1.0)
+
+    def _summary_bytes(self) -> bytes:
+        """Data end, summary section (schemas, channels, statistics, indexes, offsets), footer and magic."""
+        sink = self._sink
+        rb = RecordBuilder()
+        DataEnd(data_section_crc=0).write(rb)
+        data_end = rb.end()
+        summary_start = sink.pos + len(data_end)
+        srb = RecordBuilder()
+        groups: list[tuple[int, int, int]] = []
+
+        def group(opcode: int, records: Iterable[Any]) -> None:
+            start = srb.count
+            for r in records:
+                r.write(srb)
+            groups.append((opcode, summary_start + start, srb.count - start))
+
+        group(0x03, self._schema_records)
+        group(0x04, self._channel_records)
+        stats = Statistics(
+            message_count=self._message_count,
+            schema_count=len(self._schema_records),
+            channel_count=len(self._channel_records),
+            attachment_count=0,
+            metadata_count=len(sink.metadata_indexes),
+            chunk_count=len(sink.chunk_indexes),
+            message_start_time=self._start_ns or 0,
+            message_end_time=self._end_ns,
+            channel_message_counts=dict(self._counts),
+        )
+        group(0x0B, [stats])
+        group(0x08, sink.chunk_indexes)
+        group(0x0D, sink.metadata_indexes)
+        offsets_start = summary_start + srb.count
+        for opcode, start, length in groups:
+            SummaryOffset(group_opcode=opcode, group_start=start, group_length=length).write(srb)
+        summary = srb.end()
+        crc = zlib.crc32(struct.pack("<BQQQ", 0x02, 20, summary_start, offsets_start), zlib.crc32(summary))
+        frb = RecordBuilder()
+        Footer(summary_start=summary_start, summary_offset_start=offsets_start, summary_crc=crc).write(frb)
+        return data_end + summary + frb.end() + MAGIC
 
     @property
     def closed(self) -> bool:
@@ -498,6 +657,19 @@ class Recorder:
             if not self._closed:
                 self.close()
         except Exception:
+            pass
+
+
+#: Recorders not yet closed: closed at interpreter exit while their writer threads can still run.
+_OPEN: weakref.WeakSet[Recorder] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_recorders() -> None:
+    for rec in list(_OPEN):
+        try:
+            rec.close()
+        except Exception:  # noqa: BLE001 - exit goes on; the file is still recoverable by a scan
             pass
 
 
