@@ -418,7 +418,8 @@ class Scheduler:
         )
 
     def _stage_warn(self, stage: str, message: str) -> None:
-        self.warn(f"{stage}: {message}")
+        """A stage's ``context.log``: the message prefixed with the stage name (once, if it has it)."""
+        self.warn(message if message.startswith(f"{stage}: ") else f"{stage}: {message}")
 
     def _create_runners(self) -> None:
         self.runners = []
