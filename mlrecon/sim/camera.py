@@ -133,7 +133,7 @@ class DepthNoiseModel:
         ndarray
             (H, W) float32 noisy, quantised depth, metres; 0 = no measurement.
         """
-        z = np.asarray(depth, float)
+        z = np.asarray(depth, np.float32)
         H, W = z.shape
         valid = z > 0
         # Incidence angle: between the normal and the ray towards the camera.
@@ -142,13 +142,17 @@ class DepthNoiseModel:
             theta = incidence_angles(normals, K)
         if sigma is None:
             sigma = self.sigma(z, theta)
-        noise = rng.standard_normal((H, W), dtype=np.float32)
-        noisy = z + noise * sigma + rng.normal(0.0, self.frame_offset_rms)
+        noisy = rng.standard_normal((H, W), dtype=np.float32)
+        noisy *= sigma
+        noisy += z
+        noisy += np.float32(rng.normal(0.0, self.frame_offset_rms))
         holes = ~valid | (z < self.z_min) | (z > self.z_max)
-        # Grazing angles.
+        # Grazing angles (random draws only where the probability is positive).
         t0, t1 = np.deg2rad(self.theta_hole_start_deg), np.deg2rad(self.theta_hole_full_deg)
-        p_graze = np.clip((theta - t0) / (t1 - t0), 0.0, 1.0)
-        holes |= rng.random((H, W), dtype=np.float32) < p_graze
+        gi = np.flatnonzero(theta > t0)
+        if len(gi):
+            p_graze = np.clip((theta.ravel()[gi] - t0) / (t1 - t0), 0.0, 1.0)
+            holes.ravel()[gi[rng.random(len(gi)) < p_graze]] = True
         # Projector shadow: the projector sits `baseline` to the camera's +x, so a near surface at column e
         # shadows the far surface to its right over f*b*(1/z_near - 1/z_far) pixels. Vectorised over the
         # edges: every edge pixel spawns candidates up to the widest possible shadow.
@@ -180,10 +184,14 @@ class DepthNoiseModel:
         vj = np.abs(np.diff(zf, axis=0)) > self.edge_jump
         edge[1:] |= vj
         edge[:-1] |= vj
-        holes |= edge & (rng.random((H, W), dtype=np.float32) < self.edge_flicker)
-        holes |= rng.random((H, W), dtype=np.float32) < self.dropout
-        q = np.round(noisy / self.quantum) * self.quantum
-        return np.where(holes | (q <= 0), 0.0, q).astype(np.float32)
+        ei = np.flatnonzero(edge)
+        holes.ravel()[ei[rng.random(len(ei)) < self.edge_flicker]] = True
+        # Random dropout: a binomial count of pixels at uniformly drawn places.
+        n_drop = int(rng.binomial(H * W, self.dropout))
+        holes.ravel()[rng.integers(0, H * W, n_drop)] = True
+        q = np.round(noisy / np.float32(self.quantum)) * np.float32(self.quantum)
+        q[holes | (q <= 0)] = 0.0
+        return q.astype(np.float32, copy=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,15 +206,16 @@ class ColorNoiseModel:
         """(H, W, 3) uint8 clean colour, exposure ``gain`` -> (H, W, 3) uint8 noisy colour.
 
         The noise is luminance noise, shared by the three channels (a camera's ISP suppresses chroma noise
-        much more than luma noise); its std follows the pixel's mean level.
+        much more than luma noise); its std follows the pixel's mean level. The gain is a 256-entry table.
         """
-        c = color.astype(np.float32)
-        c *= np.float32(gain)
-        level = color.mean(axis=2).astype(np.uint8)
+        level = (color.sum(axis=2, dtype=np.uint16) // 3).astype(np.uint8)
         lut = np.sqrt(self.read_dn**2 + self.shot**2 * np.arange(256) * gain).astype(np.float32)
-        c += (rng.standard_normal(level.shape, dtype=np.float32) * lut[level])[..., None]
-        np.clip(c, 0, 255, out=c)
-        return np.rint(c, out=c).astype(np.uint8)
+        noise = rng.standard_normal(level.shape, dtype=np.float32)
+        noise *= lut[level]
+        out = (np.arange(256) * gain).astype(np.float32)[color]
+        out += noise[..., None]
+        np.clip(out, 0, 255, out=out)
+        return np.rint(out, out=out).astype(np.uint8)
 
 
 def exposure_gains(n: int, rng: np.random.Generator, rms: float = 0.03, hz: float = 30.0) -> np.ndarray:
