@@ -239,6 +239,6 @@ def test_a_stream_that_stops_is_reported_live(tmp_path: Path, capsys: pytest.Cap
     out = tmp_path / "o.mcap"
     assert main(["run", str(g), "--input", str(rec), "--output", str(out), "--realtime"]) == 0
     err = capsys.readouterr().err
-    assert "has delivered nothing for 2.0 s (stream stopped?)" in err, err
-    assert "resumed after" in err, err
+    assert "warning: the input recording has delivered nothing for 2.0 s (stream stopped?)" in err, err
+    assert "warning: the input recording resumed after 2." in err, err
     assert sum(1 for tp, _t, _p in read(out) if tp == "/y") == 12
