@@ -239,3 +239,28 @@ def test_back_face_culling_same_depth_on_closed_mesh() -> None:
     flipped = Mesh(tri.vertices, tri.faces[:, ::-1])
     back = render(flipped, T, K, 640, 480, cull_back=True).mask.any()
     assert front != back
+
+
+def test_random_triangle_soups_match_ray_casting() -> None:
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    @settings(max_examples=25, deadline=None)
+    @given(st.integers(0, 2**32 - 1), st.integers(1, 12))
+    def check(seed: int, n: int) -> None:
+        rng = np.random.default_rng(seed)
+        tri = rng.uniform(-0.1, 0.1, (n, 3, 3)) + np.array([0.0, 0.0, 0.5])
+        mesh = Mesh(tri.reshape(-1, 3), np.arange(3 * n).reshape(n, 3))
+        Ks = np.array([[150.0, 0, 39.5], [0, 150.0, 29.5], [0, 0, 1]])
+        r = render(mesh, np.eye(4), Ks, 80, 60)
+        v, u = np.mgrid[0:60, 0:80]
+        t, _ = ray_triangle_intersect(np.zeros((4800, 3)), camera_rays(Ks, u.ravel(), v.ravel()), tri)
+        d = r.depth.ravel().astype(float)
+        hit = np.isfinite(t)
+        assert (hit != (d > 0)).sum() <= 3 * n  # only pixel centres exactly on an edge may differ
+        both = hit & (d > 0)
+        # Where both see something, the depth is the nearest surface's (or an edge-tie neighbour's).
+        close = np.abs(t[both] - d[both]) < 1e-6
+        assert close.mean() > 0.99
+
+    check()
