@@ -73,6 +73,15 @@ def test_untrained_network_is_the_identity() -> None:
     torch.testing.assert_close(xs, x, rtol=0, atol=0)
 
 
+def test_constant_sequence_passes_unchanged_through_any_weights() -> None:
+    net = _net(channels=16)  # random weights everywhere, heads included
+    x = torch.randn(2, 9, 1).expand(2, 9, 80).contiguous()
+    with torch.no_grad():
+        x1, xs = net(x)
+    torch.testing.assert_close(x1, x, rtol=0, atol=0)
+    torch.testing.assert_close(xs, x, rtol=0, atol=0)
+
+
 def _pose_batch(seed: int) -> torch.Tensor:
     from mlrecon.refine.dataset import WindowSampler, make_scan
 

@@ -69,7 +69,7 @@ def test_constant_pose_unchanged_and_missing_stays_missing(name: str) -> None:
     assert [o.log_time_ns for o in out] == [ts for ts, _ in _stream(T, valid)]
     assert all(o.port == "pose" for o in out)
     assert [o.payload.valid for o in out] == list(valid)
-    tol = 2e-5 if name == "refine.pose_refiner" else 1e-12  # float32 network
+    tol = 1e-6 if name == "refine.pose_refiner" else 1e-12  # the network runs in float32
     for o in out:
         if o.payload.valid:
             np.testing.assert_allclose(o.payload.T, T0, atol=tol)

@@ -23,7 +23,8 @@ With kernel size k, stage 1 sees ``3 + (k-1) * 31`` frames (65 for k = 3: the in
 side) and stage 2 adds ``2 + (k-1) * 255`` (512), a total receptive field of 577 frames (19 s at 30 Hz), more
 than twice the training window, so in training every output frame depends on every input frame. No
 normalisation layer mixes time, so the receptive fields are exact. The output heads start at zero: an
-untrained network is the identity.
+untrained network is the identity. No layer has a bias and GELU(0) = 0, so zero increments give zero
+corrections: a constant pose sequence comes out exactly unchanged, trained or not.
 """
 
 from __future__ import annotations
@@ -80,9 +81,10 @@ class DilatedBlock(nn.Module):
             dilation=dilation,
             padding=dilation * (kernel - 1) // 2,
             padding_mode="replicate",
+            bias=False,
         )
         self.act = nn.GELU()
-        self.mix = nn.Conv1d(channels, channels, 1)
+        self.mix = nn.Conv1d(channels, channels, 1, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + self.mix(self.act(self.conv(x)))
@@ -93,7 +95,7 @@ class TemporalEncoder(nn.Module):
 
     def __init__(self, c_in: int, channels: int, dilations: tuple[int, ...], kernel: int) -> None:
         super().__init__()
-        self.inp = nn.Conv1d(c_in, channels, 1)
+        self.inp = nn.Conv1d(c_in, channels, 1, bias=False)
         self.blocks = nn.ModuleList([DilatedBlock(channels, d, kernel) for d in dilations])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -116,13 +118,11 @@ class PoseRefinerNet(nn.Module):
         if cfg.kernel % 2 != 1:
             raise ValueError(f"kernel must be odd for centred convolutions, got {cfg.kernel}")
         self.e1 = TemporalEncoder(2 * 9, cfg.channels1, STAGE1_DILATIONS, cfg.kernel)
-        self.head1 = nn.Conv1d(cfg.channels1, 9, 1)
+        self.head1 = nn.Conv1d(cfg.channels1, 9, 1, bias=False)
         self.e2 = TemporalEncoder(2 * (9 + 9) + cfg.channels1, cfg.channels2, STAGE2_DILATIONS, cfg.kernel)
-        self.head2 = nn.Conv1d(cfg.channels2, 9, 1)
+        self.head2 = nn.Conv1d(cfg.channels2, 9, 1, bias=False)
         for head in (self.head1, self.head2):
             nn.init.zeros_(head.weight)
-            if head.bias is not None:
-                nn.init.zeros_(head.bias)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         f1 = self.e1(increments(x))
