@@ -92,6 +92,25 @@ def test_fit_recovers_known_image_to_probe_with_outliers() -> None:
     assert corner_distance_mm(exact, t_true).max() < 1e-6
 
 
+def test_outer_weight_by_cross_validation() -> None:
+    _, _, g, t_true = synthetic_sequence(0, 0)
+    rng = np.random.default_rng(9)
+    from test_calib_synth import frame_poses, intersect_dots
+
+    t_ph_img = frame_poses(60, rng)
+    dots = intersect_dots(g, t_ph_img) + rng.normal(0, 0.3, (60, 3, 3, 2))
+    t_probe_ph = np.linalg.inv(t_ph_img @ np.linalg.inv(t_true))
+    w, scores = sp.select_outer_weight(g, dots, t_probe_ph)
+    assert w in sp.OUTER_WEIGHTS and set(scores) == set(sp.OUTER_WEIGHTS)
+    assert w == 0.0 or scores[w] == min(scores.values())
+    t, t_lsq, _ = sp.fit_and_refine(g, dots, t_probe_ph, w)
+    assert corner_distance_mm(t, t_true).max() < 0.3
+    # Weight 0 is PLUS's least squares itself; too few frames to hold any out: 0 as well.
+    t0, t_lsq0, _ = sp.fit_and_refine(g, dots, t_probe_ph, 0.0)
+    assert np.array_equal(t0, t_lsq0)
+    assert sp.select_outer_weight(g, dots[:12], t_probe_ph[:12]) == (0.0, {})
+
+
 def test_plus_error_statistics_keeps_95_percent() -> None:
     e = np.concatenate([np.ones(95), np.full(5, 100.0)])
     mean, std, mx = sp.plus_error_statistics(e)
@@ -280,6 +299,10 @@ def test_fcal_2_0_against_plus_results(plus_dir: Path) -> None:
     val = read_sequence(plus_file("fCal_Test_Validation_3NWires_fCal2.0.igs.mha"))
     r = calibrate_spatial(cfg, cal, val)
     assert r["pre3d_validation_mean_mm"] <= 0.540  # type: ignore[operator]
+    # The outer-wire weight comes from cross-validation on the calibration frames, never the validation.
+    scores = r["outer_wire_weight_cv_pre3d_mm"]
+    assert set(scores) == {str(w) for w in sp.OUTER_WEIGHTS}  # type: ignore[arg-type]
+    assert r["outer_wire_weight"] in sp.OUTER_WEIGHTS
     assert corner_distance_mm(np.array(r["image_to_probe"]), PLUS_MATRIX, PLUS_CLIP_CORNERS).max() < 0.5
     root = ET.parse(plus_file("FreehandCalibration3NWires_fCal2.0.results.xml")).getroot()
     plus_ok = {i for i, v in _plus_segmented(root, "CalibrationData").items() if v is not None}

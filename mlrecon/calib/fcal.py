@@ -206,7 +206,10 @@ def calibrate_spatial(
     flip_p, flip_w, label_scores = sp.choose_labeling(geometry, cal.dots_px, cal.t_probe_phantom)
     cal.dots_px = sp.relabel(cal.dots_px, flip_p, flip_w)
     val.dots_px = sp.relabel(val.dots_px, flip_p, flip_w)
-    t_ref, t_lsq, outliers = sp.fit_and_refine(geometry, cal.dots_px, cal.t_probe_phantom)
+    weight, cv_scores = (
+        sp.select_outer_weight(geometry, cal.dots_px, cal.t_probe_phantom) if refine else (0.0, {})
+    )
+    t_ref, t_lsq, outliers = sp.fit_and_refine(geometry, cal.dots_px, cal.t_probe_phantom, weight)
     t_final = t_ref if refine else t_lsq
 
     def pre3d(t: np.ndarray, s: SegmentedFrames) -> tuple[float, float, float]:
@@ -218,7 +221,9 @@ def calibrate_spatial(
     return {
         "image_to_probe": t_final.tolist(),
         "image_to_probe_lsq": t_lsq.tolist(),
-        "refined": bool(refine),
+        "refined": bool(refine and weight > 0),
+        "outer_wire_weight": weight,
+        "outer_wire_weight_cv_pre3d_mm": {str(w): v for w, v in cv_scores.items()},
         "pre3d_validation_mean_mm": v[0],
         "pre3d_validation_std_mm": v[1],
         "pre3d_calibration_mean_mm": c[0],

@@ -9,9 +9,10 @@ Pipeline (the PLUS fCal method, then a refinement):
    correspondences, iteratively dropping equations whose residual is more than 3 standard deviations from
    the mean (PLUS's ``LSQRMinimize``); the third column is completed as the normalised cross product of
    the first two, scaled to their mean length.
-3. :func:`refine_wire_distance`: starting from that, minimise the 3D distance of *every* segmented dot
-   (outer wires included) mapped into the Phantom frame to its wire line, over a similarity-constrained
-   ImageToProbe (rotation, translation, two pixel spacings), with a robust loss.
+3. :func:`fit_and_refine`: starting from that, minimise the middle-wire points' 3D error plus
+   ``outer_weight`` times the outer-wire dots' 3D distance to their wires. ``outer_weight`` is chosen by
+   :func:`select_outer_weight`, K-fold cross-validation over contiguous blocks of *calibration* frames
+   (the validation sequence is never used to choose it); 0 means PLUS's least-squares result is kept.
 
 :func:`reprojection_errors_3d` / :func:`plus_error_statistics` compute PLUS's 3D reprojection error
 ("PRE3D"): for every middle-wire point, the distance between ImageToProbe applied to its pixel position and
@@ -33,6 +34,9 @@ from mlrecon.errors import UserError
 
 MIN_EQUATIONS = 8
 MIN_FRAMES = 10
+#: Candidate outer-wire weights for the cross-validation; 0 is PLUS's least squares (no refinement).
+OUTER_WEIGHTS = (0.0, 0.03, 0.1, 0.3, 1.0)
+CV_FOLDS = 5
 
 
 def homogeneous_px(points_px: np.ndarray) -> np.ndarray:
@@ -251,14 +255,15 @@ def fit_and_refine(
     geometry: NWireGeometry,
     dots_px: np.ndarray,
     t_probe_phantom: np.ndarray,
-    outer_weight: float = 0.1,
+    outer_weight: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """LSQ ImageToProbe with outlier rejection, then the 3D wire-distance refinement.
 
     The refinement minimises, over a general pixels -> mm ImageToProbe (columns 0, 1, 3), the 3D distance of
     every middle-wire dot to its point on the diagonal wire (Carbajal's middle-wire position) plus
     ``outer_weight`` times the 3D distance of every outer-wire dot to its wire line, on the frames the
-    least-squares step did not reject.
+    least-squares step did not reject. ``outer_weight`` 0 returns the least-squares result itself (the
+    refinement's objective is then the least-squares one); None chooses it by :func:`select_outer_weight`.
 
     Parameters
     ----------
@@ -301,9 +306,70 @@ def fit_and_refine(
         r_out = _points_to_lines(ph[:, outer_idx], o[None, outer_idx], d[None, outer_idx]).ravel()
         return np.concatenate([r_mid, outer_weight * r_out])
 
+    if outer_weight is None:
+        outer_weight = select_outer_weight(geometry, dots_px, t_probe_phantom)[0]
+    if outer_weight <= 0:
+        return t_lsq.copy(), t_lsq, np.asarray(outlier_frames, bool)
     p0 = np.concatenate([t_lsq[:3, 0], t_lsq[:3, 1], t_lsq[:3, 3]])
     sol = least_squares(residuals, p0, x_scale="jac", method="lm")
     return matrix(sol.x), t_lsq, np.asarray(outlier_frames, bool)
+
+
+def select_outer_weight(
+    geometry: NWireGeometry,
+    dots_px: np.ndarray,
+    t_probe_phantom: np.ndarray,
+    candidates: tuple[float, ...] = OUTER_WEIGHTS,
+    folds: int = CV_FOLDS,
+) -> tuple[float, dict[float, float]]:
+    """Outer-wire weight of the refinement by cross-validation on the calibration frames only.
+
+    The frames are split into ``folds`` contiguous blocks (neighbouring frames of a sweep are correlated,
+    so blocks rather than random frames are held out); for each candidate weight and block, ImageToProbe is
+    fitted on the other blocks and PLUS's PRE3D errors of the held-out block are collected. Scores are the
+    PRE3D means over all held-out errors (smallest 95 %, as PLUS summarises). The best-scoring weight is
+    taken only if it beats weight 0 (PLUS's least squares, the simpler model) by more than one standard
+    error of the paired per-point error difference (the "one-standard-error rule"), over the points that
+    weight 0's 95 % keeps; otherwise, and when a training split would hold fewer than :data:`MIN_FRAMES`
+    frames, the result is 0.
+
+    Parameters
+    ----------
+    dots_px : np.ndarray
+        ``(F, n, 3, 2)`` calibration dots, pixels.
+    t_probe_phantom : np.ndarray
+        ``(F, 4, 4)`` mm.
+
+    Returns
+    -------
+    weight : float
+    scores : dict
+        candidate -> cross-validated PRE3D mean, mm.
+    """
+    f = dots_px.shape[0]
+    blocks = np.array_split(np.arange(f), folds)
+    if folds < 2 or min(f - len(b) for b in blocks) < MIN_FRAMES:
+        return 0.0, {}
+    held: dict[float, list[np.ndarray]] = {w: [] for w in candidates}
+    for block in blocks:
+        train = np.setdiff1d(np.arange(f), block)
+        mid = middle_points_probe(geometry, dots_px[block], t_probe_phantom[block])
+        for w in candidates:
+            try:
+                t, _, _ = fit_and_refine(geometry, dots_px[train], t_probe_phantom[train], outer_weight=w)
+            except UserError:
+                return 0.0, {}
+            held[w].append(reprojection_errors_3d(t, dots_px[block][:, :, 1], mid).ravel())
+    errs = {w: np.concatenate(e) for w, e in held.items()}
+    scores = {w: plus_error_statistics(e)[0] for w, e in errs.items()}
+    best = min(candidates, key=lambda w: (scores[w], w))
+    if best == 0.0 or 0.0 not in errs:
+        return float(best), scores
+    base = errs[0.0]
+    kept = np.argsort(base)[: int(np.floor(len(base) * 0.95 + 0.5))]
+    diff = errs[best][kept] - base[kept]
+    se = float(diff.std(ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else np.inf
+    return (float(best) if diff.mean() < -se else 0.0), scores
 
 
 def relabel(dots_px: np.ndarray, flip_patterns: bool, flip_wires: bool) -> np.ndarray:
