@@ -367,3 +367,29 @@ def test_concurrent_writers_and_the_flush_timer_lose_nothing(tmp_path: Path) -> 
     with open(path, "rb") as f:
         seqs = [msg.sequence for _, _ch, msg in make_reader(f).iter_messages(topics=["/w0"])]
     assert seqs == list(range(300))
+
+
+def test_read_ahead_gives_the_library_order_and_stops_with_the_reader(tmp_path: Path) -> None:
+    import threading
+
+    path = tmp_path / "ahead.mcap"
+    rng = np.random.default_rng(2)
+    with mcap_io.Recorder(path, chunk_size=10_000, flush_interval_s=None) as rec:
+        for i in range(120):
+            rec.write("/us/image", (i * 7919) % 120 * 1000, m.Image(rng.integers(0, 256, (32, 64), np.uint8)))
+            rec.write("/x", i * 1000 + 1, m.Scalar(i))
+    assert McapSource(path).report.chunks > 20
+    with open(path, "rb") as f:
+        want = [
+            (c.topic, msg.log_time, msg.data)
+            for _, c, msg in make_reader(f).iter_messages(log_time_order=True)
+        ]
+    got = [(topic, t, data) for topic, _, t, data in mcap_io.read_raw(path)]
+    assert sorted(got, key=lambda g: g[1]) == sorted(want, key=lambda w: w[1]) and len(got) == 240
+    assert [g[1] for g in got] == sorted(g[1] for g in got)
+    it = mcap_io.read_raw(path)
+    for _ in range(3):
+        next(it)
+    assert any(th.name.startswith("mcap-read") for th in threading.enumerate())
+    it.close()  # type: ignore[attr-defined]
+    assert not any(th.name.startswith("mcap-read") for th in threading.enumerate())

@@ -66,6 +66,8 @@ __all__ = [
 ]
 
 _COMPRESSION = ("zstd", "lz4", "none")
+#: zstd level of recordings: the first of zstd's fast (negative) levels, see :class:`Recorder`.
+DEFAULT_ZSTD_LEVEL = -1
 
 
 class RecordingError(UserError):
@@ -351,7 +353,10 @@ class Recorder:
     profile : str
         MCAP profile string written in the header.
     level : int
-        zstd compression level (1 is fast enough for 640x480 RGB-D at 30 Hz on one core).
+        zstd compression level, default :data:`DEFAULT_ZSTD_LEVEL` (-1; ``zstd -1`` ... ``-5`` are the fast
+        levels, 1 ... 19 the stronger ones). -1 gives within a few percent of level 1's size on RGB-D
+        frames and skips entropy coding of what does not compress (sensor noise), which makes noisy frames
+        3x faster to write and 8x faster to read (docs/runtime.md, Performance).
     fsync : bool
         Also ``os.fsync`` after each chunk (survives an OS crash, costs a disk round trip per chunk).
     background : bool
@@ -374,7 +379,7 @@ class Recorder:
         flush_interval_s: float | None = 1.0,
         chunk_span_s: float | None = 1.0,
         profile: str = "",
-        level: int = 1,
+        level: int = DEFAULT_ZSTD_LEVEL,
         fsync: bool = False,
         background: bool = True,
     ) -> None:

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import array
 import bisect
+import collections
+import concurrent.futures
 import dataclasses
 import heapq
 import struct
@@ -764,12 +766,16 @@ class McapSource:
         channel_ids: set[int] | None,
         start_ns: int | None,
         end_ns: int | None,
+        prefetch: _Prefetch | None = None,
     ) -> list[tuple[int, int, int, int, bytes]]:
         """Messages of one chunk (or run) passing the filters: (log_time, order, index, channel_id, data)."""
         out: list[tuple[int, int, int, int, bytes]] = []
         if ref.chunked:
             try:
-                _, _, records = self._load_chunk(f, ref.offset, ref.length - 9)
+                if prefetch is not None:
+                    records = prefetch.get(ref, f)
+                else:
+                    _, _, records = self._load_chunk(f, ref.offset, ref.length - 9)
                 it = _iter_records(records)
                 items = list(it)
             except Corrupt as e:
@@ -853,7 +859,9 @@ class McapSource:
         heapq.heapify(heap)
         starts = [h[0] for h in sorted(heap, key=lambda h: h[1])]
         self._order = _OrderTracker(all(a <= b for a, b in zip(starts, starts[1:], strict=False)))
-        with self._open() as f:
+        # the chunk placeholders leave the heap in (start_ns, order) order: that is the order chunks load
+        loads = [self.chunks[h[1]] for h in sorted(heap)]
+        with self._open() as f, _Prefetch(self, loads) as prefetch:
             while heap:
                 t, order, index, cid, data = heapq.heappop(heap)
                 if index < 0:
@@ -861,7 +869,7 @@ class McapSource:
                     self.chunks_opened += 1
                     if wanted is not None and channel_ids is not None:
                         channel_ids |= {c for c, ch in self._channels.items() if ch[2] in wanted}
-                    for item in self._chunk_messages(f, ref, channel_ids, start_ns, end_ns):
+                    for item in self._chunk_messages(f, ref, channel_ids, start_ns, end_ns, prefetch):
                         heapq.heappush(heap, item)
                     if len(infos) != len(self._channels):
                         infos = self.channels
@@ -891,6 +899,72 @@ class McapSource:
                 except Corrupt:
                     self.report.skipped_records += 1
         return out
+
+
+class _Prefetch:
+    """Reads and decompresses the next chunks of a merge on a background thread ("mcap-read").
+
+    While the caller parses and hands out the messages of one chunk, the next one (in load order) is read,
+    decompressed and checked: ``f.read``, zstd, lz4 and ``zlib.crc32`` release the GIL, so this runs on
+    another core. At most ``ahead`` chunks wait decompressed, and only chunks of at most ``max_bytes``
+    compressed bytes are read ahead, so memory stays bounded; others load when asked for.
+
+    Parameters
+    ----------
+    src : McapSource
+        The source; only its read-only settings are used from the thread (size, limits, CRC switch).
+    loads : list of ChunkRef
+        Every chunk and run the merge will open, in the order it opens them.
+    """
+
+    def __init__(self, src: McapSource, loads: list[ChunkRef], ahead: int = 1, max_bytes: int = 64 << 20):
+        self._src = src
+        self._todo = collections.deque(r for r in loads if r.chunked and r.length <= max_bytes)
+        self._ahead = max(1, ahead)
+        self._pending: dict[int, concurrent.futures.Future[bytes]] = {}
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None
+        self._file: IO[bytes] | None = None
+        if len(self._todo) > 1:
+            self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="mcap-read")
+            self._file = src._open()
+
+    def _load(self, ref: ChunkRef) -> bytes:
+        assert self._file is not None
+        return self._src._load_chunk(self._file, ref.offset, ref.length - 9)[2]
+
+    def _fill(self) -> None:
+        while self._pool is not None and self._todo and len(self._pending) < self._ahead:
+            ref = self._todo.popleft()
+            self._pending[ref.order] = self._pool.submit(self._load, ref)
+
+    def get(self, ref: ChunkRef, f: IO[bytes]) -> bytes:
+        """The decompressed records of ``ref`` (raises Corrupt like :meth:`McapSource._load_chunk`).
+
+        A chunk that was not read ahead is read here, from the caller's file ``f``.
+        """
+        fut = self._pending.pop(ref.order, None)
+        if fut is None:
+            if self._todo and self._todo[0].order == ref.order:
+                self._todo.popleft()
+            self._fill()
+            return self._src._load_chunk(f, ref.offset, ref.length - 9)[2]
+        self._fill()  # start the next one before waiting for this one
+        return fut.result()
+
+    def __enter__(self) -> _Prefetch:
+        self._fill()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._pool is not None:
+            for fut in self._pending.values():
+                fut.cancel()
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        self._pending.clear()
+        if self._file is not None:
+            self._file.close()
+            self._file = None
 
 
 class _OrderTracker:
