@@ -11,7 +11,8 @@ Protocol (documented in docs/compounding.md):
    its neighbourhood of the smoothed compounded volume (Gaussian, ``sigma_vox``): the polarity (darker or
    brighter than the tissue around it; lesions may be either) and the threshold (halfway between the
    median intensity inside the structure and in the tissue ring around it) come from the voxels there.
-   Only components the reconstruction covers for at least ``min_covered`` (90 %) of their voxels count.
+   Only lesions the reconstruction covers for at least ``min_covered`` (90 %) of their voxels count;
+   vessels run through the whole phantom, so their covered part is evaluated.
 3. The truth component is matched with the thresholded connected component overlapping it most.
 4. Per matched structure: Dice, Hausdorff distance (max and 95th percentile of the symmetric surface
    distances), average symmetric surface distance, and the size error along the truth component's principal
@@ -279,7 +280,8 @@ def evaluate(
         for comp in range(1, nt + 1):
             whole = tl == comp
             t = whole & covered
-            if t.sum() < min_voxels or t.sum() < min_covered * whole.sum():
+            need = min_covered if cls != 3 else 0.0  # vessels: the covered part
+            if t.sum() < min_voxels or t.sum() < need * whole.sum():
                 continue
             p = est.segment(t)
             target = t if ref is None else ref.segment(t)
