@@ -6,13 +6,16 @@ opaque, so neither side decodes: the difference is the scheduling itself).
 (b) ``frames``: 640x480 rgb8 + 32FC1 depth frame pairs replayed -> passthrough -> recorded, vs a plain loop
 that reads, decodes and writes the same file (and vs the raw-copy floor: read bytes, write bytes): frame
 pairs per second and their ratio, in wall time and in CPU time of this process (steadier on a shared
-machine). (c) ``stream`` (option ``stream_gb``, 0 = skip): replay of a multi-GB
-recording through one passthrough, resident memory sampled. Options: ``n`` (chain messages), ``frames``,
-``compression`` (zstd | lz4 | none for the recordings), ``stream_gb``.
+machine; it counts every thread: the Recorder compresses and the reader decompresses on threads of their
+own). (c) ``stream`` (option ``stream_gb``, 0 = skip): replay of a multi-GB recording through one
+passthrough, resident memory sampled. Options: ``n`` (chain messages), ``frames``, ``compression`` (zstd |
+lz4 | none for the recordings), ``level`` (zstd level, default the Recorder's), ``stream_gb``. The result
+also carries the 1-minute load average and CPU count: wall-time rates on a shared machine need them.
 """
 
 from __future__ import annotations
 
+import os
 import tempfile
 import textwrap
 import threading
@@ -22,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from mlrecon.io.mcap_io import Recorder, read_raw
+from mlrecon.io.mcap_io import DEFAULT_ZSTD_LEVEL, Recorder, read_raw
 from mlrecon.runtime import messages
 from mlrecon.runtime.channels import recording_channels
 from mlrecon.runtime.messages import Image, Scalar
@@ -83,11 +86,11 @@ def _chain(folder: Path, n: int, compression: str) -> dict[str, Any]:
     }
 
 
-def _frames(folder: Path, n: int, compression: str) -> dict[str, Any]:
+def _frames(folder: Path, n: int, compression: str, level: int) -> dict[str, Any]:
     src = folder / "frames.mcap"
     rng = np.random.default_rng(0)
     yy, xx = np.mgrid[0:480, 0:640]
-    with Recorder(src, compression=compression) as rec:
+    with Recorder(src, compression=compression, level=level) as rec:
         for i in range(n):
             t = int(round(i * 1e9 / 30))
             base = ((xx + 3 * i) % 256).astype(np.uint8)
@@ -110,21 +113,21 @@ def _frames(folder: Path, n: int, compression: str) -> dict[str, Any]:
 
     def plain_decode_encode() -> tuple[float, float]:
         t0, c0 = time.perf_counter(), time.process_time()
-        with Recorder(out, compression=compression) as rec:
+        with Recorder(out, compression=compression, level=level) as rec:
             for topic, schema, t, data in read_raw(src):
                 rec.write("/out/" + topic.rsplit("/", 1)[1], t, messages.decode(schema, data))
         return time.perf_counter() - t0, time.process_time() - c0
 
     def plain_copy() -> tuple[float, float]:
         t0, c0 = time.perf_counter(), time.process_time()
-        with Recorder(out, compression=compression) as rec:
+        with Recorder(out, compression=compression, level=level) as rec:
             for topic, schema, t, data in read_raw(src):
                 rec.write_encoded("/out/" + topic.rsplit("/", 1)[1], t, schema, data)
         return time.perf_counter() - t0, time.process_time() - c0
 
     def ours() -> tuple[float, float]:
         t0, c0 = time.perf_counter(), time.process_time()
-        with Recorder(out, compression=compression) as rec:
+        with Recorder(out, compression=compression, level=level) as rec:
             res = Scheduler(g, input_path=src, recorder=rec).run()
         assert res.stats[0]["messages_out"] == n and res.error is None
         return time.perf_counter() - t0, time.process_time() - c0
@@ -138,6 +141,7 @@ def _frames(folder: Path, n: int, compression: str) -> dict[str, Any]:
         "frame_pairs": n,
         "size": "640x480 rgb8 + 32FC1",
         "compression": compression,
+        "zstd_level": level if compression == "zstd" else None,
         "input_mb": src.stat().st_size / 1e6,
         "runtime_pairs_per_s": fps,
         "plain_decode_encode_pairs_per_s": n / t_plain,
@@ -147,6 +151,9 @@ def _frames(folder: Path, n: int, compression: str) -> dict[str, Any]:
         "cpu_runtime_pairs_per_s": n / c_ours,
         "cpu_plain_decode_encode_pairs_per_s": n / c_plain,
         "cpu_plain_copy_pairs_per_s": n / c_copy,
+        "cpu_runtime_ms_per_pair": c_ours / n * 1e3,
+        "load_avg_1min": os.getloadavg()[0],
+        "cpus": os.cpu_count(),
         "goal_pairs_per_s": GOAL_FPS,
         "meets_goal": fps >= GOAL_FPS,
     }
@@ -198,12 +205,13 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     n = int(options.get("n", 10_000 if quick else 100_000))
     frames = int(options.get("frames", 60 if quick else 300))
     compression = str(options.get("compression", "zstd"))
+    level = int(options.get("level", DEFAULT_ZSTD_LEVEL))
     stream_gb = float(options.get("stream_gb", 0))
     with tempfile.TemporaryDirectory(prefix="mlrecon-bench-") as tmp:
         folder = Path(tmp)
         out: dict[str, Any] = {
             "chain": _chain(folder, n, compression),
-            "frames": _frames(folder, frames, compression),
+            "frames": _frames(folder, frames, compression, level),
         }
         if stream_gb > 0:
             out["stream"] = _stream(folder, stream_gb)
