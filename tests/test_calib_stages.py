@@ -14,6 +14,7 @@ from test_calib_temporal import _write_recording
 from mlrecon.calib.calibration_file import save_yaml
 from mlrecon.calib.fcal import relative_transform
 from mlrecon.cli import main
+from mlrecon.geometry.transforms import look_at
 from mlrecon.io.mcap_io import Recorder, read
 from mlrecon.runtime.messages import Calibration, Image, Pose, Scalar
 from mlrecon.runtime.stage import StageConfigError, StageContext, registry
@@ -169,3 +170,38 @@ def test_simulated_water_tank_recording(tmp_path: Path, capsys: pytest.CaptureFi
     assert main(["calibrate", "temporal", "--fixed", str(rec), "--moving", str(rec), "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert abs(r["us_lag_s"] - lag) <= 0.002
+
+
+def camera_tracked_recording(src: Path, dst: Path, noise_m: float, seed: int) -> None:
+    """The paper's temporal case from a water-tank recording: /us/image kept, the tracker's T_Ref_P turned
+    into camera-tracked poses /probe/pose/tracked = T_C_Ref T_Ref_P (fixed T_C_Ref, frame "camera") with
+    RGB-D-tracking-like position jitter; a few poses are marked missing as after a lost track."""
+    rng = np.random.default_rng(seed)
+    t_w_c = look_at(np.array([0.3, -0.4, 0.5]), np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    t_c_ref = np.linalg.inv(t_w_c)
+    with Recorder(dst) as rec:
+        for topic, t, payload in read(src, ["/us/image", "/tracker/probe_to_reference", "/truth/us_lag"]):
+            if topic == "/tracker/probe_to_reference":
+                T = t_c_ref @ np.asarray(payload.T)
+                T[:3, 3] += rng.normal(0.0, noise_m, 3)
+                rec.write("/probe/pose/tracked", t, Pose(T, "camera", valid=rng.random() > 0.03))
+            else:
+                rec.write(topic, t, payload)
+
+
+def test_camera_tracked_poses_against_us_stream(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`calibrate temporal --moving-channel /probe/pose/tracked`: camera-frame poses vs the B-mode stream."""
+    wt = tmp_path / "wt.mcap"
+    sim = ["simulate", "--scene", "water-tank", "--seconds", "6", "--seed", "5", "--us-lag", "0.047"]
+    assert main([*sim, "--out", str(wt)]) == 0
+    capsys.readouterr()
+    rec = tmp_path / "tracked.mcap"
+    camera_tracked_recording(wt, rec, noise_m=0.0002, seed=1)
+    (lag,) = [p.value for _, _, p in read(rec, ["/truth/us_lag"])]
+    args = ["calibrate", "temporal", "--fixed", str(rec), "--moving", str(rec)]
+    assert main([*args, "--moving-channel", "/probe/pose/tracked", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["moving_source"] == "/probe/pose/tracked" and abs(r["us_lag_s"] - lag) <= 0.002
+    # Without --moving-channel the tracked channel is found by default too.
+    assert main([*args, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["us_lag_s"] == r["us_lag_s"]

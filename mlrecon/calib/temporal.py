@@ -46,6 +46,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import gaussian_filter1d
 
 from mlrecon.errors import UserError
 
@@ -314,6 +315,8 @@ def estimate_lag(
         ft, fv, mt, mv = ft[fs], fv[fs], mt[ms], mv[ms]
         if len(ft) < 4 or len(mt) < 4 or np.ptp(mv) <= 1e-12:
             raise UserError("too few samples in PLUS's common time range")
+    if not plus_compatible:
+        mt, mv = smooth_moving_signal(mt, mv, resolution_s)
     period = (ft[-1] - ft[0]) / (len(ft) - 1)
     if period <= 0:
         raise UserError("fixed signal timestamps do not increase")
@@ -346,6 +349,38 @@ def estimate_lag(
     _, n, sd = matcher.compare(lag, -1.0 if inverted else 1.0)
     rms = float(np.sqrt(max(-score, 0.0) * (n if plus_compatible else 1)) * sd) if n else float("nan")
     return LagResult(lag, 1.0 - 0.5 * -score, coarse, cc, fine, fc, inverted, rms, n)
+
+
+def smooth_moving_signal(
+    times: np.ndarray, values: np.ndarray, resolution_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Moving signal on a ``resolution_s`` grid, Gaussian-smoothed with sigma = its median sample period.
+
+    Linear interpolation of a noisy signal has a noise variance that depends on where the interpolation
+    point falls between samples (full at a sample, half midway); with video and tracker rates in a fixed
+    ratio that makes the matching cost periodic in the lag and pulls the optimum by a few milliseconds
+    (camera-tracked poses with 0.5 mm jitter: +-6 ms). Smoothing over one sample period makes the noise
+    level independent of the phase; a symmetric kernel shifts nothing, and it attenuates motion at 1 Hz
+    by under 1 %.
+
+    Parameters
+    ----------
+    times, values : np.ndarray
+        ``(m,)`` increasing times (s) and values.
+    resolution_s : float
+        Grid step, seconds.
+
+    Returns
+    -------
+    (grid times, smoothed values) : tuple of np.ndarray
+    """
+    dt = float(np.median(np.diff(times))) if len(times) > 1 else 0.0
+    if dt <= 0 or dt < 2 * resolution_s:
+        return times, values
+    grid = np.arange(times[0], times[-1] + resolution_s / 2, resolution_s)
+    grid = grid[grid <= times[-1]]
+    fine = np.interp(grid, times, values)
+    return grid, gaussian_filter1d(fine, dt / resolution_s, mode="nearest")
 
 
 def lag_from_poses(
