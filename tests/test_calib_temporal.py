@@ -196,3 +196,25 @@ def test_mcap_inputs_and_channel_options(tmp_path: Path, capsys: pytest.CaptureF
     c = load_calibration(tmp_path / "sp.yaml")
     assert c.lag_s == pytest.approx(0.061, abs=0.002)
     assert main([*args, "--clip", "0", "0", "0", "5"]) == 2
+
+
+def test_plus_config_temporal_element(tmp_path: Path) -> None:
+    """The rectangle and max lag come from the temporal element (new or old name), never <Segmentation>."""
+    seg = '<Segmentation ClipRectangleOrigin="215 41" ClipRectangleSize="368 510" />'
+    new = (
+        '<vtkPlusTemporalCalibrationAlgo ClipRectangleOrigin="5 6" ClipRectangleSize="70 80" '
+        'MaximumMovingLagSec="0.7" />'
+    )
+    cases = {
+        "new.xml": (f"<PlusConfiguration>{seg}{new}</PlusConfiguration>", ((5, 6, 70, 80), 0.7)),
+        "none.xml": (f"<PlusConfiguration>{seg}</PlusConfiguration>", (None, None)),
+    }
+    for name, (xml, expected) in cases.items():
+        (tmp_path / name).write_text(xml)
+        assert plus_temporal_settings(str(tmp_path / name)) == expected
+    (tmp_path / "bad.xml").write_text(
+        '<PlusConfiguration><vtkTemporalCalibrationAlgo ClipRectangleOrigin="a b" ClipRectangleSize="1 2"/>'
+        "</PlusConfiguration>"
+    )
+    with pytest.raises(UserError, match="ClipRectangleOrigin"):
+        plus_temporal_settings(str(tmp_path / "bad.xml"))
