@@ -3,8 +3,8 @@
 * NaN / zero depth: the probe is not visible to the divergence check (invalid check) and its tracked pose is
   marked missing, never wrong; tracking is re-initialised at the next check on good data.
 * inf depth (every other row): treated as no data; tracking goes on, accurate.
-* all-black colour frames: see the xfail below (a wrong pose is published as valid, and the chain does not
-  recover afterwards).
+* all-black colour frames: see the xfail below (wrong poses are published as valid, from the first black
+  frame to the end).
 * dropped frames (a 0.5 s pose gap): the compounder skips the B-mode frames across the gap and says how
   many; repeated and non-monotonic timestamps: replay delivers in log-time order, ``inspect`` counts the
   out-of-order messages, refine and compound run through them.
@@ -12,7 +12,8 @@
 
 The tracking chain is ``bench/track.py``'s ``CHAIN_YAML`` (segment.reference, track.icg, detect.divergence,
 reinit.global, as in ``pipeline.yaml``) plus refine.median, with the checks at 10 Hz instead of 3 Hz so
-that a short recording (27 frames of the tracker's test scene, 640x480) holds four faults.
+that a short recording (27 frames of the tracker's test scene, 640x480, a 3 cm sweep in 1/3 cm steps
+one frame before each check) holds four faults.
 """
 
 from __future__ import annotations
@@ -56,13 +57,21 @@ def _chain_yaml() -> str:
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list]:  # type: ignore[type-arg]
-    """The graph file and N rendered frames of a slow 3 cm sweep (rendered once for every test)."""
-    from mlrecon.track.testscene import TestScene
+    """The graph file and N frames of a slow 3 cm sweep in steps: one render per check interval, each frame
+    of the interval with its own depth noise (rendered once for every test)."""
+    from mlrecon.track.testscene import Frame, TestScene
 
     d = tmp_path_factory.mktemp("sensor")
     rng = np.random.default_rng(7)
     sc = TestScene()
-    frames = [(sc, sc.render(T, rng)) for T in sc.sweep(N, rng, length_m=0.03)]
+    steps = [sc.render(T, rng) for T in sc.sweep(N // CHECK_EVERY + 1, rng, length_m=0.03)]
+    frames = []
+    for i in range(N):
+        f = steps[(i + 1) // CHECK_EVERY]  # the probe steps one frame before each check
+        v = f.depth > 0
+        depth = f.depth.copy()
+        depth[v] = np.round((depth[v] + rng.normal(0, 5e-4, int(v.sum()))) * 1000.0) / 1000.0
+        frames.append((sc, Frame(f.color, depth, f.mask, f.T_C_P)))
     g = d / "chain.yaml"
     g.write_text(_chain_yaml())
     return g, frames
@@ -151,11 +160,11 @@ def test_nan_zero_inf_depth(
 
 @pytest.mark.xfail(
     strict=True,
-    reason="all-black colour frames: segment.reference returns a mask of most of the image, "
-    "detect.divergence "
-    "calls it consistent and track.icg publishes a valid pose ~30 mm off; afterwards the masks stay small "
-    "(~850 px instead of ~4000) and reinit.global never finds the probe again on good frames. Expected: the "
-    "pose marked missing on black frames and tracking back at the first check on good frames.",
+    reason="all-black colour frames: segment.reference returns a mask of most of the image (62,000 px), "
+    "detect.divergence calls it consistent and track.icg publishes valid poses 10-30 mm off from the first "
+    "black frame to the end of the recording; the masks on the good frames after stay at ~850 px instead "
+    "of ~4,000 and no check fires. Expected: poses marked missing on black frames, tracking back and "
+    "accurate at the next checks on good frames.",
 )
 def test_all_black_colour_frames(
     scene: tuple[Path, list], tmp_path: Path, capsys: pytest.CaptureFixture[str]
