@@ -3,6 +3,8 @@
 * NaN / zero depth: the probe is not visible to the divergence check (invalid check) and its tracked pose is
   marked missing, never wrong; tracking is re-initialised at the next check on good data.
 * inf depth (every other row): treated as no data; tracking goes on, accurate.
+* camera intrinsics all zero or all NaN: no pose (marked missing), invalid checks, back on the next good
+  frames.
 * all-black colour frames: see the xfail below (wrong poses are published as valid, from the first black
   frame to the end).
 * dropped frames (a 0.5 s pose gap): the compounder skips the B-mode frames across the gap and says how
@@ -78,7 +80,8 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list]:  # typ
 
 
 def doctored(path: Path, frames: list, faults: dict[int, str]) -> Path:  # type: ignore[type-arg]
-    """Write the frames with ``faults[i]`` in {"nan", "zero", "inf", "black"} applied to frame i."""
+    """Write the frames with ``faults[i]`` applied to frame i: depth "nan", "zero", "inf" (every other
+    row), colour "black", or intrinsics "k-zero" / "k-nan" (K all zeros / all NaN)."""
     with Recorder(path) as r:
         for i, (sc, f) in enumerate(frames):
             t = int(i * FRAME_NS)
@@ -92,7 +95,8 @@ def doctored(path: Path, frames: list, faults: dict[int, str]) -> Path:  # type:
                 depth[::2] = np.inf
             elif kind == "black":
                 color[:] = 0
-            r.write("/camera/calibration", t, CameraInfo(sc.K, sc.width, sc.height))
+            K = {"k-zero": np.zeros((3, 3)), "k-nan": np.full((3, 3), np.nan)}.get(kind or "", sc.K)
+            r.write("/camera/calibration", t, CameraInfo(K, sc.width, sc.height))
             r.write("/camera/color", t, Image(color, "rgb8", "camera"))
             r.write("/camera/depth", t, Image(depth.astype(np.float32), "32FC1", "camera"))
             r.write("/truth/probe_pose", t, Pose(f.T_C_P))
@@ -156,6 +160,23 @@ def test_nan_zero_inf_depth(
     ref = errors_mm(chans, "/probe/pose/refined")
     assert all(ref[i] is None for i in (3, 4, 5, 15, 16, 17))
     assert all(e is None or e < 8.0 for e in ref.values()), {i: e and round(e, 2) for i, e in ref.items()}
+
+
+def test_zero_and_nan_intrinsics(
+    scene: tuple[Path, list],  # type: ignore[type-arg]
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    graph, frames = scene
+    faults = {**dict.fromkeys(range(9, 12), "k-zero"), **dict.fromkeys(range(15, 18), "k-nan")}
+    chans = run_chain(graph, doctored(tmp_path / "k.mcap", frames, faults), capsys)
+    err = errors_mm(chans, "/probe/pose/tracked")
+    wrong = {i: e for i, e in err.items() if e is not None and e > 5.0}
+    assert not wrong, f"valid poses more than 5 mm off: {wrong}"
+    assert all(err[i] is None for i in faults), err  # no camera model: no pose, marked missing
+    checks = dict(chans["/probe/divergence"])
+    assert not checks[9].valid and not checks[15].valid
+    assert all(err[i] is not None for i in (*range(0, 9), *range(12, 15), *range(18, N))), err
 
 
 @pytest.mark.xfail(
