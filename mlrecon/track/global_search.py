@@ -28,6 +28,9 @@ from mlrecon.track.divergence import backproject_mask
 from mlrecon.track.icg import ICGConfig, ICGTracker
 from mlrecon.track.view_model import ViewModel, view_pose
 
+OCCLUDED_COST = 1.0
+"""Coarse cost of a model point hidden behind a nearer measurement (1 = as bad as a miss)."""
+
 
 @dataclasses.dataclass
 class SearchResult:
@@ -132,7 +135,7 @@ def coarse_scores(
     err = np.where(good, np.minimum(np.abs(zm - ps[..., 2]), trunc_m) / trunc_m, 1.0)
     # a model point behind a nearer measurement (the hand) is unknown, not wrong
     occluded = ins & (zm > 0) & (zm < ps[..., 2] - occlusion_m) & ~good
-    err = np.where(occluded, 0.5, err)
+    err = np.where(occluded, OCCLUDED_COST, err)
     uc, vc, insc = proj(pc)
     cerr = np.where(insc, np.minimum(dist_out[vc, uc], trunc_px) / trunc_px, 1.0)
     return np.asarray(err.mean(axis=1) + cerr.mean(axis=1))
