@@ -8,9 +8,11 @@ that reads, decodes and writes the same file (and vs the raw-copy floor: read by
 pairs per second and their ratio, in wall time and in CPU time of this process (steadier on a shared
 machine; it counts every thread: the Recorder compresses and the reader decompresses on threads of their
 own). (c) ``stream`` (option ``stream_gb``, 0 = skip): replay of a multi-GB recording through one
-passthrough, resident memory sampled. Options: ``n`` (chain messages), ``frames``, ``compression`` (zstd |
-lz4 | none for the recordings), ``level`` (zstd level, default the Recorder's), ``stream_gb``. The result
-also carries the 1-minute load average and CPU count: wall-time rates on a shared machine need them.
+passthrough, resident memory sampled. Options: ``n`` (chain messages), ``frames``, ``compression``
+(zstd | lz4 | none for the recordings), ``level`` (zstd level, default the Recorder's), ``stream_gb``,
+``tmp`` (folder for the recordings; default /dev/shm where it has room, see :func:`_tmp_root`). The
+result also carries the 1-minute load average, the CPU count and ``tmp_dir``: wall-time rates on a
+shared machine need them.
 """
 
 from __future__ import annotations
@@ -207,7 +209,8 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     compression = str(options.get("compression", "zstd"))
     level = int(options.get("level", DEFAULT_ZSTD_LEVEL))
     stream_gb = float(options.get("stream_gb", 0))
-    with tempfile.TemporaryDirectory(prefix="mlrecon-bench-") as tmp:
+    tmp_root = _tmp_root(options.get("tmp"), frames, stream_gb)
+    with tempfile.TemporaryDirectory(prefix="mlrecon-bench-", dir=tmp_root) as tmp:
         folder = Path(tmp)
         out: dict[str, Any] = {
             "chain": _chain(folder, n, compression),
@@ -215,4 +218,24 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
         }
         if stream_gb > 0:
             out["stream"] = _stream(folder, stream_gb)
+    out["tmp_dir"] = tmp_root or tempfile.gettempdir()
     return out
+
+
+def _tmp_root(option: Any, frames: int, stream_gb: float) -> str | None:
+    """Folder for the benchmark's recordings: ``-o tmp=DIR``, else /dev/shm (tmpfs) when it has room.
+
+    The frames part writes ~2.2 MB a pair per round (about 6 GB for the full run): on a disk the kernel's
+    write-back throttling, not the runtime, then sets the wall-clock rate. A memory-backed folder measures
+    the runtime; ``-o tmp=/tmp`` (or any disk folder) measures it with the disk.
+    """
+    if option:
+        return str(option)
+    shm = Path("/dev/shm")
+    need = 3 * frames * 2_200_000 + 200_000_000 + int(stream_gb * 1e9)
+    try:
+        if stream_gb <= 0 and shm.is_dir() and os.statvfs(shm).f_bavail * os.statvfs(shm).f_frsize > 2 * need:
+            return str(shm)
+    except OSError:
+        pass
+    return None
