@@ -150,3 +150,39 @@ def test_opencl_stick_exact_and_gradient_within_rounding() -> None:
     np.testing.assert_array_equal(na, nb)
     d = np.abs(a.astype(int) - b.astype(int))
     assert d.max() <= 1 and np.count_nonzero(d) <= 1e-3 * d.size
+
+
+def test_opencl_band_leaves_far_holes_and_matches_numpy() -> None:
+    """Only the band within reach is processed on the device: far holes stay 0, the rest match numpy."""
+    pytest.importorskip("pyopencl")
+    from mlrecon.compound.holefill_opencl import band, stick_fill_opencl
+    from mlrecon.compound.opencl_backend import device_name
+    from mlrecon.errors import UserError
+
+    try:
+        device_name()
+    except UserError as e:
+        pytest.skip(str(e))
+    vol, known = _sparse(shape=(30, 21, 37), frac=0.5, seed=4)
+    known[:, :, 20:] = False  # a slab far from data: 17 columns of holes
+    vol[~known] = 0
+    idx = band(known, 3)
+    z, y, x = np.unravel_index(idx, known.shape)
+    assert x.max() == 22 and not known.reshape(-1)[idx].any()
+    holes = np.nonzero(~known)
+    v, ok = stick_fill(vol, known, holes, 5, 1)
+    full, newly = stick_fill_opencl(vol, known, 5, 1)
+    np.testing.assert_array_equal(newly[holes], ok)
+    np.testing.assert_array_equal(full[holes][ok], v[ok])
+    assert not newly[:, :, 23:].any()
+    acc = known.astype(np.uint16)
+    for el in (E(type="STICK", stick_length_limit=5, number_of_sticks=2), E(type="GRADIENT_AWARE", size=4)):
+        a = fill_holes(vol, acc, [el])
+        b = fill_holes(vol, acc, [el], backend="opencl")
+        d = np.abs(a.astype(int) - b.astype(int))
+        if el.type == "STICK":  # a stick needs data on both sides: nothing beyond the data's edge
+            np.testing.assert_array_equal(a, b)
+            assert not b[:, :, 20:].any()
+        else:  # four layers reach columns 20..23
+            assert d.max() <= 1 and np.count_nonzero(d) <= 1e-3 * d.size
+            assert not b[:, :, 24:].any() and b[:, :, 20:24].all()

@@ -83,11 +83,18 @@ def fill_holes(
         if backend == "opencl" and el.type in ("STICK", "GRADIENT_AWARE"):
             from mlrecon.compound import holefill_opencl as hc
 
+            # Sparse results: flat indices and values of the holes filled (only the band within reach).
             if el.type == "STICK":
-                full, newly = hc.stick_fill_opencl(volume, known, el.stick_length_limit, el.number_of_sticks)
+                index, values = hc.stick_fill_sparse(
+                    volume, known, el.stick_length_limit, el.number_of_sticks
+                )
             else:
-                full, newly = hc.gradient_aware_fill_opencl(volume, known, max_distance=el.size)
-        elif el.type == "GRADIENT_AWARE":
+                index, values = hc.gradient_aware_fill_sparse(volume, known, max_distance=el.size)
+            take = todo.reshape(-1)[index]
+            out.reshape(-1)[index[take]] = values[take]
+            todo.reshape(-1)[index[take]] = False
+            continue
+        if el.type == "GRADIENT_AWARE":
             full, newly = gradient_aware_fill(volume, known, max_distance=el.size)
         if full is not None:
             sel = newly & todo

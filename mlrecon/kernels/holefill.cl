@@ -1,4 +1,5 @@
-// Hole filling kernels: PLUS's STICK and the gradient-aware fill, one work-item per voxel.
+// Hole filling kernels: PLUS's STICK and the gradient-aware fill, one work-item per listed voxel (the band
+// of holes within reach of known data; the host lists them, see holefill_opencl.py).
 // numpy references: mlrecon/compound/holefill.py (stick_fill, gradient_aware_fill).
 //
 // Volumes are (nz, ny, nx) C order, flat index (z * ny + y) * nx + x. "known" = accumulation != 0.
@@ -14,18 +15,23 @@
 __constant int STICKS[39] = {1, 0, 0, 0, 1, 0, 0, 0, 1, 1, 1, 0, 1, 0, 1, 0, 1, 1, 1, -1, 0, 1, 0, -1, 0, 1, -1,
                              1, 1, 1, -1, 1, 1, 1, -1, 1, -1, -1, 1};
 
+// Voxel coordinates of a listed flat index (32-bit: volumes have fewer than 2^32 voxels).
+#define DECODE(i) \
+    uint t_ = (uint)(i) / (uint)nx; \
+    int x = (int)((uint)(i) - t_ * (uint)nx), y = (int)(t_ % (uint)ny), z = (int)(t_ / (uint)ny);
+
 inline int inside(int x, int y, int z, int nx, int ny, int nz) {
     return x >= 0 && x < nx && y >= 0 && y < ny && z >= 0 && z < nz;
 }
 
-// STICK (PLUS semantics, see holefill.py). out must be a separate buffer; filled[] = 1 where a hole was set.
-__kernel void stick(__global const VAL_T* vol, __global const uchar* known, __global VAL_T* out,
-                    __global uchar* filled, const int nx, const int ny, const int nz, const int limit,
-                    const int n_sticks, const int integer_values, const double vmin, const double vmax) {
-    int x = get_global_id(0), y = get_global_id(1), z = get_global_id(2);
-    long i = ((long)z * ny + y) * nx + x;
-    filled[i] = 0;
-    if (known[i]) { out[i] = vol[i]; return; }
+// STICK (PLUS semantics, see holefill.py) at voxel (x, y, z); returns 1 and sets *res where a stick fits.
+// score[3 * total + |d|^2 - 1] = 1 / (total * sqrt(|d|^2)), computed on the host in double (same IEEE
+// operations as the numpy reference, so the scores and the choice of sticks are bit-identical).
+inline int stick_at(__global const VAL_T* vol, __global const uchar* known, __global const double* score,
+                    int x, int y, int z, const int nx, const int ny, const int nz, const int limit,
+                    const int n_sticks, const int integer_values, double* res) {
+    const long plane = (long)nx * ny;
+    const long i0 = (long)z * plane + (long)y * nx + x;
     double vals[13], scores[13];
     for (int s = 0; s < 13; ++s) {
         int dx = STICKS[3 * s], dy = STICKS[3 * s + 1], dz = STICKS[3 * s + 2];
@@ -34,7 +40,7 @@ __kernel void stick(__global const VAL_T* vol, __global const uchar* known, __gl
         for (int j = 1; j + 1 <= limit; ++j) {
             int xx = x + j * dx, yy = y + j * dy, zz = z + j * dz;
             if (!inside(xx, yy, zz, nx, ny, nz)) break;
-            long k = ((long)zz * ny + yy) * nx + xx;
+            long k = i0 + j * (dz * plane + dy * nx + dx);
             if (known[k]) { fwd = j; fval = (double)vol[k]; break; }
         }
         scores[s] = 0.0;
@@ -43,7 +49,7 @@ __kernel void stick(__global const VAL_T* vol, __global const uchar* known, __gl
         for (int j = 1; j + fwd + 1 <= limit; ++j) {
             int xx = x - j * dx, yy = y - j * dy, zz = z - j * dz;
             if (!inside(xx, yy, zz, nx, ny, nz)) break;
-            long k = ((long)zz * ny + yy) * nx + xx;
+            long k = i0 - j * (dz * plane + dy * nx + dx);
             if (known[k]) { rvs = j; rval = (double)vol[k]; break; }
         }
         if (!rvs) continue;
@@ -52,7 +58,7 @@ __kernel void stick(__global const VAL_T* vol, __global const uchar* known, __gl
         double w_rvs = 1.0 - w_fwd;
         double v = w_rvs * rval + w_fwd * fval;
         vals[s] = integer_values ? trunc(v) : v;
-        scores[s] = 1.0 / (total * sqrt((double)(dx * dx + dy * dy + dz * dz)));
+        scores[s] = score[3 * (fwd + rvs + 1) + dx * dx + dy * dy + dz * dz - 1];
     }
     double sum_wv = 0.0, sum_w = 0.0;
     int used = 0;
@@ -69,21 +75,34 @@ __kernel void stick(__global const VAL_T* vol, __global const uchar* known, __gl
             }
         }
     }
-    if (sum_w > 0.0) {
-        double r = sum_wv / sum_w;
-        if (integer_values) r = trunc(r);
-        out[i] = (VAL_T)clamp(r, vmin, vmax);
-        filled[i] = 1;
-    } else {
-        out[i] = (VAL_T)0;
-    }
+    if (sum_w <= 0.0) return 0;
+    double r = sum_wv / sum_w;
+    *res = integer_values ? trunc(r) : r;
+    return 1;
+}
+
+// STICK over a list of hole voxels (flat indices idx[j]): value[j], filled[j] = 1 where a stick fits.
+__kernel void stick(__global const VAL_T* vol, __global const uchar* known, __global const uint* idx,
+                    __global const double* score, __global VAL_T* value, __global uchar* filled, const int nx, const int ny, const int nz,
+                    const int limit, const int n_sticks, const int integer_values, const double vmin,
+                    const double vmax) {
+    size_t j = get_global_id(0);
+    uint i = idx[j];
+    DECODE(i)
+    double r = 0.0;
+    int ok = stick_at(vol, known, score, x, y, z, nx, ny, nz, limit, n_sticks, integer_values, &r);
+    value[j] = ok ? (VAL_T)clamp(r, vmin, vmax) : (VAL_T)0;
+    filled[j] = (uchar)ok;
 }
 
 // Mean of the known values in the 3x3x3 box around each voxel (0 and cnt 0 where none).
-__kernel void box_mean(__global const float* val, __global const uchar* known, __global float* mean,
-                       __global uchar* has_mean, const int nx, const int ny, const int nz) {
-    int x = get_global_id(0), y = get_global_id(1), z = get_global_id(2);
-    long i = ((long)z * ny + y) * nx + x;
+// Computed at the listed voxels idx[j] (the others keep the buffers' zeros: list every voxel within
+// Chebyshev distance 1 of known data, where a mean can exist).
+__kernel void box_mean(__global const float* val, __global const uchar* known, __global const uint* idx,
+                       __global float* mean, __global uchar* has_mean, const int nx, const int ny,
+                       const int nz) {
+    long i = idx[get_global_id(0)];
+    DECODE(i)
     float s = 0.0f;
     int c = 0;
     for (int dz = -1; dz <= 1; ++dz)
@@ -98,11 +117,13 @@ __kernel void box_mean(__global const float* val, __global const uchar* known, _
     has_mean[i] = c > 0;
 }
 
-// Unit gradient (3 floats) and edge strength of the box mean, by central differences where both sides exist.
-__kernel void gradient(__global const float* mean, __global const uchar* has_mean, __global float* grad,
-                       const int nx, const int ny, const int nz, const float edge_scale) {
-    int x = get_global_id(0), y = get_global_id(1), z = get_global_id(2);
-    long i = ((long)z * ny + y) * nx + x;
+// Unit gradient (3 floats) and edge strength of the box mean, by central differences where both sides exist,
+// at the listed voxels: grad[4 j ..] for voxel idx[j].
+__kernel void gradient(__global const float* mean, __global const uchar* has_mean, __global const uint* idx,
+                       __global float* grad, const int nx, const int ny, const int nz, const float edge_scale) {
+    size_t j = get_global_id(0);
+    long i = idx[j];
+    DECODE(i)
     float g[3];
     int c[3] = {x, y, z};
     int n[3] = {nx, ny, nz};
@@ -114,24 +135,27 @@ __kernel void gradient(__global const float* mean, __global const uchar* has_mea
     }
     float norm = sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
     float inv = norm > 0.0f ? 1.0f / norm : 0.0f;
-    grad[4 * i] = g[0] * inv;
-    grad[4 * i + 1] = g[1] * inv;
-    grad[4 * i + 2] = g[2] * inv;
-    grad[4 * i + 3] = fmin(norm / edge_scale, 1.0f);
+    grad[4 * j] = g[0] * inv;
+    grad[4 * j + 1] = g[1] * inv;
+    grad[4 * j + 2] = g[2] * inv;
+    grad[4 * j + 3] = fmin(norm / edge_scale, 1.0f);
 }
 
 // One fast-marching layer: every hole with a known (or earlier filled) 26-neighbour takes the weighted mean
-// of those neighbours, weights exp(-k s (g.d)^2 / |d|^2) / |d|^2. Reads have_in/val_in, writes *_out.
+// of those neighbours, weights exp(-k s (g.d)^2 / |d|^2) / |d|^2. Reads have_in/val_in, writes *_out, at
+// the listed holes idx[j] only (every hole that can be reached within the layer limit; the other voxels
+// never change, and both buffer pairs hold them).
 __kernel void gradient_layer(__global const float* val_in, __global const uchar* have_in,
-                             __global float* val_out, __global uchar* have_out, __global const float* grad,
-                             const int nx, const int ny, const int nz, const float anisotropy,
-                             __global uint* changed) {
-    int x = get_global_id(0), y = get_global_id(1), z = get_global_id(2);
-    long i = ((long)z * ny + y) * nx + x;
+                             __global float* val_out, __global uchar* have_out, __global const uint* idx,
+                             __global const float* grad, const int nx, const int ny, const int nz,
+                             const float anisotropy, __global uint* changed) {
+    size_t j = get_global_id(0);
+    long i = idx[j];
+    DECODE(i)
     val_out[i] = val_in[i];
     have_out[i] = have_in[i];
     if (have_in[i]) return;
-    float gx = grad[4 * i], gy = grad[4 * i + 1], gz = grad[4 * i + 2], st = grad[4 * i + 3];
+    float gx = grad[4 * j], gy = grad[4 * j + 1], gz = grad[4 * j + 2], st = grad[4 * j + 3];
     float sw = 0.0f, sv = 0.0f;
     for (int dz = -1; dz <= 1; ++dz)
         for (int dy = -1; dy <= 1; ++dy)
@@ -152,4 +176,13 @@ __kernel void gradient_layer(__global const float* val_in, __global const uchar*
         have_out[i] = 2;  // filled in this layer
         if (!*changed) atomic_or(changed, 1u);
     }
+}
+
+// Compact read-back: value[j], have[j] of the listed voxels idx[j].
+__kernel void gather(__global const float* val, __global const uchar* have, __global const uint* idx,
+                     __global float* val_c, __global uchar* have_c) {
+    size_t j = get_global_id(0);
+    long i = idx[j];
+    val_c[j] = val[i];
+    have_c[j] = have[i];
 }
