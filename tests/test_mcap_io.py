@@ -393,3 +393,12 @@ def test_read_ahead_gives_the_library_order_and_stops_with_the_reader(tmp_path: 
     assert any(th.name.startswith("mcap-read") for th in threading.enumerate())
     it.close()  # type: ignore[attr-defined]
     assert not any(th.name.startswith("mcap-read") for th in threading.enumerate())
+
+
+def test_a_stream_that_fails_at_once_leaves_no_writer_thread() -> None:
+    import threading
+
+    before = sum(th.name == "mcap-writer" for th in threading.enumerate())
+    with pytest.raises(mcap_io.RecordingError, match="No space left on device"):
+        mcap_io.Recorder(_FullDisk(4))
+    assert sum(th.name == "mcap-writer" for th in threading.enumerate()) == before

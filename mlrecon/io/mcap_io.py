@@ -422,7 +422,9 @@ class Recorder:
         self._sink = _ByteSink(stream, own, compression, level, fsync, background)
         self._sink.put(MAGIC + rb.end())
         self._sink.push()
-        self._raise_if_failed()
+        if self._sink.error is not None:
+            self._sink.stop()
+            self._raise_if_failed()
         if flush_interval_s is not None and flush_interval_s > 0:
             self._timer = threading.Thread(
                 target=_flush_loop,
