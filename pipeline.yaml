@@ -32,7 +32,7 @@ stages:
     outputs: {pose: /probe/pose/reinit}
 
   - name: refine
-    uses: refine.median
+    uses: refine.pose_refiner       # or refine.kalman | refine.median | refine.mean | refine.one_euro | refine.none
     inputs: {pose: /probe/pose/tracked}
     outputs: {pose: /probe/pose/refined}
 
