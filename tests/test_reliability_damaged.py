@@ -9,6 +9,7 @@ header through ``mlrecon import-plus`` and ``mlrecon compound``.
 from __future__ import annotations
 
 import json
+import resource
 import subprocess
 import sys
 import textwrap
@@ -26,14 +27,25 @@ REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 60
 
 
-def mlrecon(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
-    """Run ``python -m mlrecon ARGS`` in its own process; fail on a hang, a traceback or a MemoryError."""
+MEMORY_LIMIT = 3 << 30  # address space of each command: a runaway read fails fast instead of eating RAM
+
+
+def _limit_memory() -> None:
+    resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT, MEMORY_LIMIT))
+
+
+def mlrecon(
+    *args: str | Path, cwd: Path | None = None, timeout: float = TIMEOUT_S
+) -> subprocess.CompletedProcess[str]:
+    """Run ``python -m mlrecon ARGS`` in its own process (3 GiB address space); fail on a hang, a traceback
+    or a MemoryError."""
     r = subprocess.run(
         [sys.executable, "-m", "mlrecon", *map(str, args)],
         cwd=cwd or REPO,
         capture_output=True,
         text=True,
-        timeout=TIMEOUT_S,
+        timeout=timeout,
+        preexec_fn=_limit_memory,
     )
     assert "Traceback" not in r.stderr and "MemoryError" not in r.stderr, r.stderr
     return r
@@ -298,3 +310,43 @@ def test_plus_bad_header(tmp_path: Path, old: str, new: str, words: str) -> None
         assert r.returncode == 2, (args, r.stderr)
         msg = one_sentence(r.stderr)
         assert str(seq) in msg and words in msg
+
+
+# --- not regular files ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (("validate", "/dev/zero"), "not a regular file"),
+        (
+            ("run", "/dev/zero", "--no-input", "--no-output"),
+            "is not a regular file, expected a pipeline file",
+        ),
+        (("run", "GRAPH", "--input", "/dev/zero", "--no-output"), "is not a regular file, expected an MCAP"),
+        (("run", "GRAPH", "--input", "DIR", "--no-output"), "is not a regular file, expected an MCAP"),
+        (("inspect", "/dev/zero"), "/dev/zero"),
+        (("compound", "--input", "/dev/zero", "--out", "OUT/v.mha"), "/dev/zero"),
+        (("import-plus", "DIR", "--out", "OUT/r.mcap"), "is a directory"),
+    ],
+)
+def test_devices_and_folders_as_input(
+    good: tuple[Path, Path], tmp_path: Path, args: tuple[str, ...], words: str
+) -> None:
+    _rec, g = good
+    subs = {"GRAPH": str(g), "DIR": str(tmp_path), "OUT/v.mha": str(tmp_path / "v.mha")}
+    subs["OUT/r.mcap"] = str(tmp_path / "r.mcap")
+    r = mlrecon(*(subs.get(a, a) for a in args), timeout=20)
+    assert r.returncode in (1, 2), r
+    assert words in r.stderr + r.stdout, r.stderr
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="read_sequence reads a device whole: `mlrecon import-plus /dev/zero` grows memory until it "
+    "fails (MemoryError under the test's 3 GiB limit; without one it eats the machine's RAM). Expected: "
+    "one sentence 'not a regular file', as run/validate say.",
+)
+def test_import_plus_of_a_device_does_not_hang(tmp_path: Path) -> None:
+    r = mlrecon("import-plus", "/dev/zero", "--out", tmp_path / "r.mcap", timeout=15)
+    assert r.returncode == 2 and "/dev/zero" in r.stderr

@@ -169,10 +169,20 @@ def _run(args: argparse.Namespace) -> int:
 
     pipeline: Path = args.pipeline or DEFAULT_PIPELINE
     if not pipeline.is_file():
-        raise UserError(f"{pipeline}: no such pipeline file" + ("" if args.pipeline else " (give PIPELINE)"))
+        what = (
+            "is not a regular file, expected a pipeline file"
+            if pipeline.exists()
+            else "no such pipeline file"
+        )
+        raise UserError(f"{pipeline}: {what}" + ("" if args.pipeline else " (give PIPELINE)"))
     input_path: Path | None = None if args.no_input else (args.input or default_input())
     if args.input is not None and not args.input.is_file():
-        raise UserError(f"{args.input}: no such recording (--input)")
+        what = (
+            "is not a regular file, expected an MCAP recording"
+            if args.input.exists()
+            else "no such recording"
+        )
+        raise UserError(f"{args.input}: {what} (--input)")
     rec_channels = recording_channels(input_path) if input_path is not None else {}
     try:
         graph = load(pipeline, args.sets, rec_channels)

@@ -21,7 +21,10 @@ def recording_channels(path: str | Path) -> dict[str, str]:
 
     p = Path(path)
     if not p.is_file():
-        raise UserError(f"{p}: no such recording")
+        raise UserError(
+            f"{p}: "
+            + ("is not a regular file, expected an MCAP recording" if p.exists() else "no such recording")
+        )
     try:
         src = open_recording(p)
         return {ch.topic: ch.schema_name for ch in src.channels.values()}

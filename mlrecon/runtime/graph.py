@@ -23,6 +23,8 @@ ON_ERROR = ("stop", "skip", "restart")
 POLICIES = ("block", "drop-oldest", "latest")
 STATS_CHANNEL = "/runtime/stats"
 """Channel the runtime itself writes (per-stage StageStats); a stage may not write it."""
+MAX_GRAPH_BYTES = 16 << 20
+"""Largest graph file read (a bigger one is a problem, not a memory spike)."""
 MAX_NODES = 50_000
 """Upper bound on converted YAML nodes (alias expansion bombs stop here with a problem)."""
 
@@ -478,9 +480,16 @@ def load_spec(path: str | Path) -> tuple[GraphSpec | None, list[Problem]]:
     """
     p = Path(path)
     try:
-        raw = p.read_bytes()
+        if p.exists() and not p.is_file() and not p.is_dir():
+            return None, [
+                Problem(Loc(str(path)), "not a regular file (a device or a pipe?); expected a graph file")
+            ]
+        with open(p, "rb") as f:
+            raw = f.read(MAX_GRAPH_BYTES + 1)
     except OSError as e:
         return None, [Problem(Loc(str(path)), f"cannot read graph file: {e.strerror or e}")]
+    if len(raw) > MAX_GRAPH_BYTES:
+        return None, [Problem(Loc(str(path)), f"graph file is larger than {MAX_GRAPH_BYTES >> 20} MiB")]
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
