@@ -44,54 +44,87 @@
 #define HALF_FIXED ((long)1 << 31)
 #define FRAC_MASK (((long)1 << 32) - 1)
 
-// Nearest voxel, MEAN: integer sums and counts (exact, order independent).
+// Steps n in [1, rem] from fixed-point position p (step s) until the voxel index p >> 32 changes; rem if it
+// does not change within the rem - 1 remaining pixels. Exact integer arithmetic (no rounding): the run ends
+// where the per-pixel walk would see the first different index.
+inline int steps_to_change(long p, long s, int rem) {
+    long last = p + (long)(rem - 1) * s;
+    long b, d;
+    if (s > 0) {
+        b = ((p >> FIXED_SHIFT) + 1) << FIXED_SHIFT;  // first position of the next index
+        if (last < b) return rem;
+        d = b - p;  // need n s >= d, 1 <= d <= 2^32
+    } else if (s < 0) {
+        b = (p >> FIXED_SHIFT) << FIXED_SHIFT;  // first position of this index
+        if (last >= b) return rem;
+        s = -s;
+        d = p - b + 1;  // need n s >= d, i.e. p - n |s| < b
+    } else {
+        return rem;
+    }
+    return (int)((d + s - 1) / s);  // ceil(d / s)
+}
+
+// Walk a segment as runs of pixels that share one voxel (the run boundaries computed, not found pixel by
+// pixel); the body (macro arguments) sees the run [q0, q1) of the segment and its voxel vox (-1: outside the grid).
+#define RUN_WALK(...) \
+    __global const long* m = mats + 9 * f; \
+    long px = m[0] * u0 + m[1] * v + m[2], py = m[3] * u0 + m[4] * v + m[5], pz = m[6] * u0 + m[7] * v + m[8]; \
+    const long sx = m[0], sy = m[3], sz = m[6]; \
+    const int len = k1 - k0; \
+    for (int q0 = 0; q0 < len;) { \
+        int rem = len - q0; \
+        int n = min(steps_to_change(px, sx, rem), min(steps_to_change(py, sy, rem), steps_to_change(pz, sz, rem))); \
+        int q1 = q0 + n; \
+        long ix = px >> FIXED_SHIFT, iy = py >> FIXED_SHIFT, iz = pz >> FIXED_SHIFT; \
+        long vox = (ix < 0 || ix >= nx || iy < 0 || iy >= ny || iz < 0 || iz >= nz) ? -1 : (iz * ny + iy) * (long)nx + ix; \
+        __VA_ARGS__ \
+        px += n * sx; py += n * sy; pz += n * sz; \
+        q0 = q1; \
+    }
+
+// Nearest voxel, MEAN: integer sums and counts (exact, order independent), one atomic pair per run.
 __kernel void nn_mean(__global const PIXEL_T* frames, __global const int* segs, const int n_pix,
                       const int width, const int frame_stride, __global const long* mats,
                       const int nx, const int ny, const int nz,
                       __global uint* sum, __global uint* count, const uint reject_below) {
     int c = get_global_id(0), f = get_global_id(1);
     SEGMENT_SETUP
-    NN_START
-    __global const PIXEL_T* fr = frames + (long)f * frame_stride;
-    long cur = -1;
-    uint acc_s = 0, acc_n = 0;
-    for (int k = k0; k < k1; ++k) {
-        int p = row + k - k0;
-        uint val = (uint)fr[p];
-        if (val < reject_below) { px += sx; py += sy; pz += sz; continue; }
-        NN_VOXEL(vox)
-        if (vox != cur) {
-            if (cur >= 0) { atomic_add(sum + cur, acc_s); atomic_add(count + cur, acc_n); }
-            cur = vox; acc_s = 0; acc_n = 0;
+    __global const PIXEL_T* fr = frames + (long)f * frame_stride + row;
+    RUN_WALK(
+        if (vox >= 0) {
+            uint acc_s = 0, acc_n = 0;
+            for (int q = q0; q < q1; ++q) {
+                uint val = (uint)fr[q];
+                uint ok = val >= reject_below;
+                acc_s += ok ? val : 0u;
+                acc_n += ok;
+            }
+            if (acc_n) { atomic_add(sum + vox, acc_s); atomic_add(count + vox, acc_n); }
         }
-        if (vox >= 0) { acc_s += val; acc_n += 1; }
-    }
-    if (cur >= 0) { atomic_add(sum + cur, acc_s); atomic_add(count + cur, acc_n); }
+    )
 }
 
-// Nearest voxel, MAXIMUM: atomic_max of values (exact), hit counts.
+// Nearest voxel, MAXIMUM: atomic_max of values (exact), hit counts, one atomic pair per run.
 __kernel void nn_max(__global const PIXEL_T* frames, __global const int* segs, const int n_pix,
                      const int width, const int frame_stride, __global const long* mats,
                      const int nx, const int ny, const int nz,
                      __global uint* value, __global uint* count, const uint reject_below) {
     int c = get_global_id(0), f = get_global_id(1);
     SEGMENT_SETUP
-    NN_START
-    __global const PIXEL_T* fr = frames + (long)f * frame_stride;
-    long cur = -1;
-    uint acc_m = 0, acc_n = 0;
-    for (int k = k0; k < k1; ++k) {
-        int p = row + k - k0;
-        uint val = (uint)fr[p];
-        if (val < reject_below) { px += sx; py += sy; pz += sz; continue; }
-        NN_VOXEL(vox)
-        if (vox != cur) {
-            if (cur >= 0) { atomic_max(value + cur, acc_m); atomic_add(count + cur, acc_n); }
-            cur = vox; acc_m = 0; acc_n = 0;
+    __global const PIXEL_T* fr = frames + (long)f * frame_stride + row;
+    RUN_WALK(
+        if (vox >= 0) {
+            uint acc_m = 0, acc_n = 0;
+            for (int q = q0; q < q1; ++q) {
+                uint val = (uint)fr[q];
+                uint ok = val >= reject_below;
+                acc_m = ok ? max(acc_m, val) : acc_m;
+                acc_n += ok;
+            }
+            if (acc_n) { atomic_max(value + vox, acc_m); atomic_add(count + vox, acc_n); }
         }
-        if (vox >= 0) { acc_m = max(acc_m, val); acc_n += 1; }
-    }
-    if (cur >= 0) { atomic_max(value + cur, acc_m); atomic_add(count + cur, acc_n); }
+    )
 }
 
 // Nearest voxel, LATEST, pass 1: stamp each voxel with the largest paste-order key that hits it.
