@@ -343,10 +343,19 @@ def test_devices_and_folders_as_input(
 
 @pytest.mark.xfail(
     strict=True,
-    reason="read_sequence reads a device whole: `mlrecon import-plus /dev/zero` grows memory until it "
-    "fails (MemoryError under the test's 3 GiB limit; without one it eats the machine's RAM). Expected: "
-    "one sentence 'not a regular file', as run/validate say.",
+    reason="read_sequence reads a device whole (the sequence itself, or a header's ElementDataFile): "
+    "`mlrecon import-plus` grows memory until it fails (MemoryError under the test's 3 GiB limit; without "
+    "one it takes the machine's RAM). Expected: one sentence 'not a regular file', as run/validate say, "
+    "and a data file read only as far as DimSize needs.",
 )
-def test_import_plus_of_a_device_does_not_hang(tmp_path: Path) -> None:
-    r = mlrecon("import-plus", "/dev/zero", "--out", tmp_path / "r.mcap", timeout=15)
+@pytest.mark.parametrize("where", ["sequence", "ElementDataFile"])
+def test_import_plus_of_a_device_does_not_hang(tmp_path: Path, where: str) -> None:
+    seq = Path("/dev/zero")
+    if where == "ElementDataFile":
+        seq = tmp_path / "h.mhd"
+        seq.write_text(
+            "ObjectType = Image\nNDims = 3\nDimSize = 4 3 2\nElementType = MET_UCHAR\n"
+            "Seq_Frame0000_Timestamp = 1\nSeq_Frame0001_Timestamp = 2\nElementDataFile = /dev/zero\n"
+        )
+    r = mlrecon("import-plus", seq, "--out", tmp_path / "r.mcap", timeout=15)
     assert r.returncode == 2 and "/dev/zero" in r.stderr
