@@ -124,6 +124,8 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
         "throughput_ratio_ours_vs_mcap_lib": round(lib["seconds"] / ours["seconds"], 2),
         "throughput_ratio_ours_no_crc_vs_mcap_lib": round(lib["seconds"] / best["ours_no_crc"]["seconds"], 2),
         "throughput_ratio_recovered_vs_mcap_lib": round(lib["seconds"] / rec["seconds"], 2),
-        "streams": ours["rss_growth_mb"] < 0.25 * size / 1e6 and rec["rss_growth_mb"] < 0.25 * size / 1e6,
+        # streaming: growth bounded by a constant (the current and the read-ahead chunk, compressed and not,
+        # and the reader thread's allocator cache: ~21 MB at 60 MB and at 400 MB), not by the file size
+        "streams": max(ours["rss_growth_mb"], rec["rss_growth_mb"]) < max(0.25 * size / 1e6, 32.0),
         "all_messages_read": ours["messages"] == written == lib["messages"] and rec["messages"] == written,
     }
