@@ -100,3 +100,35 @@ def test_latest_key_rebase_keeps_results() -> None:
     ref.add_frames(frames, Ts)
     np.testing.assert_array_equal(r.snapshot()[0], ref.snapshot()[0])
     assert opencl_backend.CHUNK > 1
+
+
+@pytest.mark.parametrize(
+    "R,scale,reject",
+    [
+        (np.eye(3), (0.25, 0.25), None),  # axis aligned: two steps are 0, boundaries fall on exact halves
+        (np.diag([-1.0, -1.0, 1.0]), (0.25, 0.25), None),  # negative exact steps from exact boundaries
+        (so3_exp(np.array([0.0, 0.0, np.pi])), (1.7, 1.3), 30),  # reversed axes, pixels larger than voxels
+        (so3_exp(np.array([0.4, -1.1, 2.5])), (0.11, 0.13), 200),  # oblique, long runs, most pixels rejected
+    ],
+)
+def test_nearest_runs_exact_for_any_step(
+    R: np.ndarray, scale: tuple[float, float], reject: float | None
+) -> None:
+    """The run-walking kernels compute where the voxel changes along a row: exact for zero, negative,
+    small and large steps and for frames partly outside the grid."""
+    _opencl_or_skip()
+    rng = np.random.default_rng(8)
+    frames = rng.integers(0, 256, (5, 70, 150)).astype(np.uint8)
+    Ts = np.array(
+        [
+            make_T(R @ np.diag([scale[0], scale[1], 1.0]), np.array([-3.0 + i, 2.0, 1.0 + 0.5 * i]))
+            for i in range(5)
+        ]
+    )
+    g = Grid(np.array([-20.0, -20.0, -20.0]), np.array([0.5, 0.5, 0.5]), (60, 70, 80))
+    for mode in ("mean", "maximum"):
+        s = Settings(interpolation="nearest", compounding=mode, pixel_rejection_threshold=reject)
+        (v0, c0), (v1, c1) = _both(s, frames, Ts, g)
+        assert np.count_nonzero(c0) > 500
+        np.testing.assert_array_equal(c0, c1)
+        np.testing.assert_array_equal(v0, v1)

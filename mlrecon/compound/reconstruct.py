@@ -161,6 +161,8 @@ class Reconstructor:
             )
         if frames.dtype != self.dtype:
             frames = frames.astype(self.dtype)
+        if frames.shape[0] == 0:
+            return 0
         fx = self.index_matrices(T_ref_image)
         self.frames_added += frames.shape[0]
         if self.backend == "opencl":
