@@ -104,11 +104,6 @@ def test_calibration_yaml_python_tag_is_refused(tmp_path: Path) -> None:
     assert not marker.exists()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="load_calibration puts PyYAML's multi-line error (with a caret drawing) into the UserError; "
-    "it should be one line naming file:line:column",
-)
 def test_calibration_yaml_error_is_one_line(tmp_path: Path) -> None:
     from mlrecon.calib.calibration_file import load_calibration
 

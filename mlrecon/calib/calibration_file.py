@@ -17,6 +17,7 @@ CoordinateDefinitions, ``TrackerLagSec`` of a ``TemporalCalibrationResults`` ele
 from __future__ import annotations
 
 import datetime as _dt
+import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,7 @@ from mlrecon.runtime.messages import Calibration
 
 FORMAT = "mlrecon-calibration/1"
 MM_PER_M = 1000.0
+MAX_FILE_BYTES = 64 << 20  # a calibration is a few kB; refuse anything this large unread
 
 
 def mm_to_m(t_probe_image_mm: np.ndarray) -> np.ndarray:
@@ -107,10 +109,16 @@ def load_calibration(path: str | Path, image_frame: str = "Image", probe_frame: 
         Missing file, unknown format, or no ImageToProbe in it.
     """
     p = Path(path)
+    if p.exists() and not p.is_file() and not p.is_dir():
+        raise UserError(f"{p} is not a regular file, expected a calibration file (PLUS XML or YAML)")
+    if p.is_file() and p.stat().st_size > MAX_FILE_BYTES:
+        raise UserError(f"{p} is larger than {MAX_FILE_BYTES >> 20} MiB, expected a calibration file")
     try:
         raw = p.read_bytes()
     except (FileNotFoundError, IsADirectoryError) as e:
         raise UserError(f"{p}: no such calibration file") from e
+    except OSError as e:
+        raise UserError(f"{p} cannot be read as a calibration file ({e.strerror})") from e
     text = raw.lstrip()
     if text.startswith(b"<"):
         cfg = parse_config(raw, name=str(p), path=p)
@@ -129,7 +137,7 @@ def load_calibration(path: str | Path, image_frame: str = "Image", probe_frame: 
     try:
         doc = yaml.safe_load(raw)
     except yaml.YAMLError as e:
-        raise UserError(f"{p} is neither PLUS XML nor valid YAML ({e})") from e
+        raise UserError(yaml_error_sentence(e, str(p))) from e
     if not isinstance(doc, dict):
         raise UserError(f"{p}: expected a YAML mapping with image_to_probe_mm")
     if "image_to_probe_m" in doc:
@@ -138,9 +146,65 @@ def load_calibration(path: str | Path, image_frame: str = "Image", probe_frame: 
         t_m = mm_to_m(_matrix(doc, "image_to_probe_mm", str(p)))
     else:
         raise UserError(f"{p} has no image_to_probe_mm (nor image_to_probe_m)")
-    lag = float(doc.get("us_lag_s", -float(doc.get("tracker_lag_s", 0.0))))
-    err = float(doc.get("error_mm", float("nan"))) / MM_PER_M
+    lag = (
+        _number(doc, "us_lag_s", str(p))
+        if "us_lag_s" in doc
+        else -_number(doc, "tracker_lag_s", str(p), default=0.0)
+    )
+    err = _number(doc, "error_mm", str(p), default=float("nan")) / MM_PER_M
     return Calibration(t_m, lag, err, str(p))
+
+
+_TAG_RE = re.compile(r"constructor for the tag '([^']*)'")
+
+
+def yaml_error_sentence(error: yaml.YAMLError, name: str) -> str:
+    """One line for a PyYAML error: ``name:line:column: what was wrong``, without PyYAML's caret drawing.
+
+    Parameters
+    ----------
+    error : yaml.YAMLError
+        What ``yaml.safe_load`` raised; its ``problem_mark`` (0-based line and column) gives the position.
+    name : str
+        The file, as the user named it.
+
+    Returns
+    -------
+    str
+        ``"F:L:C: YAML tag 'T' at line L, column C is not allowed, expected plain data ..."`` for a
+        tag ``safe_load`` refuses (``!!python/...``), else
+        ``"F:L:C: not valid YAML at line L, column C (while ...: problem), expected ..."``; lines and
+        columns count from 1. Never more than one line.
+    """
+    if isinstance(error, yaml.reader.ReaderError):
+        return (
+            f"{name}: byte {error.position}: not valid YAML text ({error.reason}), "
+            "expected PLUS XML or an MLRecon calibration YAML"
+        )
+    mark = getattr(error, "problem_mark", None) or getattr(error, "context_mark", None)
+    where, at = name, ""
+    if mark is not None:
+        where = f"{name}:{mark.line + 1}:{mark.column + 1}"
+        at = f" at line {mark.line + 1}, column {mark.column + 1}"
+    problem = str(getattr(error, "problem", None) or type(error).__name__)
+    tag = _TAG_RE.search(problem)
+    if tag is not None:
+        return (
+            f"{where}: YAML tag {tag.group(1)!r}{at} is not allowed, expected plain data "
+            "(numbers, strings, lists and mappings) in a calibration file"
+        )
+    context = getattr(error, "context", None)
+    what = f"{context}: {problem}" if context else problem
+    what = " ".join(what.split())
+    return f"{where}: not valid YAML{at} ({what}), expected PLUS XML or an MLRecon calibration YAML"
+
+
+def _number(doc: dict[str, Any], key: str, name: str, default: float = 0.0) -> float:
+    """``doc[key]`` as a float (``default`` if absent); anything else is one :class:`UserError` sentence."""
+    v = doc.get(key, default)
+    if isinstance(v, bool) or not (isinstance(v, (int, float)) or (isinstance(v, str) and _is_number(v))):
+        raise UserError(f"{name}: {key} is {str(v)[:40]!r}, expected a number")
+    return float(v)
 
 
 def _is_number(v: object) -> bool:
