@@ -68,10 +68,10 @@ def test_run_text_output_says_where(
 
 def test_defaults(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)
-    assert default_input() is None
+    assert default_input(Path("other.yaml")) is None  # the default pipeline would simulate one
     (tmp_path / "recordings").mkdir()
     make_recording(tmp_path / "recordings" / "default.mcap", n=2)
-    assert default_input() == Path("recordings/default.mcap")
+    assert default_input(Path("other.yaml")) == Path("recordings/default.mcap")
     assert default_output(Path("pipeline.yaml"), Path("x/rec.mcap")) == Path("recordings/rec.out.mcap")
     assert default_output(Path("a/pipe.yaml"), None) == Path("out/pipe.mcap")
 

@@ -20,11 +20,17 @@ DEFAULT_PIPELINE = Path("pipeline.yaml")
 EXIT_SIGNAL: dict[int, int] = {int(signal.SIGINT): 130, int(signal.SIGTERM): 143}
 
 
-def default_input() -> Path | None:
-    """The recording ``mlrecon run`` replays when no ``--input`` is given: ``recordings/default.mcap`` if it
+def default_input(pipeline: Path) -> Path | None:
+    """The recording ``mlrecon run`` replays when no ``--input`` is given: ``recordings/default.mcap``,
+    simulated on first use when the pipeline is the default one; for another pipeline, that file if it
     exists, else none (a graph with a source stage then runs on its own)."""
-    p = Path("recordings") / "default.mcap"
-    return p if p.is_file() else None
+    from mlrecon.cli.run_report import DEFAULT_RECORDING, ensure_default_recording
+
+    if DEFAULT_RECORDING.is_file():
+        return DEFAULT_RECORDING
+    if pipeline.resolve() == DEFAULT_PIPELINE.resolve():
+        return ensure_default_recording()
+    return None
 
 
 def default_output(pipeline: Path, input_path: Path | None) -> Path:
@@ -175,7 +181,7 @@ def _run(args: argparse.Namespace) -> int:
             else "no such pipeline file"
         )
         raise UserError(f"{pipeline}: {what}" + ("" if args.pipeline else " (give PIPELINE)"))
-    input_path: Path | None = None if args.no_input else (args.input or default_input())
+    input_path: Path | None = None if args.no_input else (args.input or default_input(pipeline))
     if args.input is not None and not args.input.is_file():
         what = (
             "is not a regular file, expected an MCAP recording"
@@ -194,6 +200,9 @@ def _run(args: argparse.Namespace) -> int:
     output: Path | None = None if args.no_output else (args.output or default_output(pipeline, input_path))
     if output is not None and input_path is not None and output.resolve() == input_path.resolve():
         raise UserError(f"--output {output} is the input recording; choose another file")
+    if output is not None:
+        # sink stages that write files (sink.volume) put them beside the output recording
+        graph.settings.setdefault("run", {})["output"] = str(output.resolve())
     mode = "live" if args.live else "realtime" if args.realtime else "replay"
     roots = default_write_roots(graph.base_dir) + tuple(p.resolve() for p in args.allow_write)
     if output is not None:
@@ -306,4 +315,24 @@ def _run(args: argparse.Namespace) -> int:
         for stage, files in result.files.items():
             for f in files:
                 print(f"mlrecon: stage {stage!r} wrote {f}")
+        if code == 0 and output is not None and input_path is not None:
+            _print_truth_report(output, input_path, result.files)
+        if output is not None:
+            print(f"mlrecon: look at it with `mlrecon view {output}` (Rerun), `mlrecon inspect {output}`,")
+            print("mlrecon: or open the .nrrd volume in 3D Slicer")
     return code
+
+
+def _print_truth_report(output: Path, input_path: Path, files: dict[str, list[str]]) -> None:
+    """On a recording with ground truth (simulated), print pose and reconstruction metrics."""
+    from mlrecon.cli import run_report
+
+    for line in run_report.format_pose_report(run_report.pose_report(output, input_path)):
+        print(line)
+    for stage_files in files.values():
+        for f in stage_files:
+            if f.endswith((".nrrd", ".mha")) and ".coverage." not in f:
+                rows = run_report.volume_report(Path(f), input_path)
+                if rows is not None:
+                    for line in run_report.format_volume_report(rows):
+                        print(line)

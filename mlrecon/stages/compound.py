@@ -252,6 +252,7 @@ class VolumeSink(Stage):
             raise StageConfigError(f"stage {self.name!r}: path {target} must end in .nrrd or .mha")
         self.target = target
         self.last: Volume | None = None
+        self.written: list[Path] = []
 
     def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
         self.last = payload
@@ -264,5 +265,8 @@ class VolumeSink(Stage):
             self.context.log("no volume arrived; nothing written")
             return []
         write_volume(self.target, self.last)
-        self.context.log(f"wrote {self.target}")
+        self.written = [self.target]
         return []
+
+    def written_files(self) -> list[Path]:
+        return list(self.written)
