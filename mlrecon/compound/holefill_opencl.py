@@ -31,7 +31,8 @@ def _kernels(val_t: str) -> dict[str, Any]:
     ctx, _ = _context()
     src = resources.files("mlrecon.kernels").joinpath("holefill.cl").read_text()
     prg = cl.Program(ctx, src).build(options=[f"-DVAL_T={val_t}"])
-    return {n: cl.Kernel(prg, n) for n in ("stick", "box_mean", "gradient", "gradient_layer", "gather")}
+    names = ("stick", "box_x", "box_pass", "gradient", "gradient_layer", "gather")
+    return {n: cl.Kernel(prg, n) for n in names}
 
 
 def _check(volume: np.ndarray) -> str:
@@ -178,7 +179,6 @@ def gradient_aware_fill_sparse(
     idx = band(kn, int(max_distance))
     if idx.size == 0:
         return np.zeros(0, np.uint32), np.zeros(0, volume.dtype)
-    near = _pad(band(kn, 1, holes_only=False))  # where a box mean can exist
     pad = _pad(idx)
     val = np.ascontiguousarray(volume, np.float32)
     k8 = kn.view(np.uint8)
@@ -186,15 +186,19 @@ def gradient_aware_fill_sparse(
     h0 = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=k8)
     v1 = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=val)
     h1 = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=k8)
-    ib, nb = _buffer(ctx, pad), _buffer(ctx, near)
+    ib = _buffer(ctx, pad)
     loc = (LOCAL,)
     mean = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n)
     has = cl.Buffer(ctx, mf.READ_WRITE, size=n)
-    cl.enqueue_fill_buffer(q, mean, np.zeros(1, np.float32), 0, 4 * n)
-    cl.enqueue_fill_buffer(q, has, np.zeros(1, np.uint8), 0, n)
+    s2 = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n)
+    c2 = cl.Buffer(ctx, mf.READ_WRITE, size=n)
     grad = cl.Buffer(ctx, mf.READ_WRITE, size=16 * pad.size)
     dims = (np.int32(nx), np.int32(ny), np.int32(nz))
-    k["box_mean"](q, (near.size,), loc, v0, h0, nb, mean, has, *dims)
+    g3 = (nx, ny, nz)
+    # 3x3x3 box mean of the known data: separable passes x, y, z (mean / has end in the first pair)
+    k["box_x"](q, g3, None, v0, h0, mean, has, *dims)
+    k["box_pass"](q, g3, None, mean, has, s2, c2, *dims, np.int32(1), np.int32(0))
+    k["box_pass"](q, g3, None, s2, c2, mean, has, *dims, np.int32(2), np.int32(1))
     k["gradient"](q, (pad.size,), loc, mean, has, ib, grad, *dims, np.float32(edge_scale))
     changed = cl.Buffer(ctx, mf.READ_WRITE, size=4)
     flag = np.zeros(1, np.uint32)

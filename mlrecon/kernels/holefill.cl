@@ -95,26 +95,51 @@ __kernel void stick(__global const VAL_T* vol, __global const uchar* known, __gl
     filled[j] = (uchar)ok;
 }
 
-// Mean of the known values in the 3x3x3 box around each voxel (0 and cnt 0 where none).
-// Computed at the listed voxels idx[j] (the others keep the buffers' zeros: list every voxel within
-// Chebyshev distance 1 of known data, where a mean can exist).
-__kernel void box_mean(__global const float* val, __global const uchar* known, __global const uint* idx,
-                       __global float* mean, __global uchar* has_mean, const int nx, const int ny,
-                       const int nz) {
-    long i = idx[get_global_id(0)];
-    DECODE(i)
+// Mean of the known values in the 3x3x3 box around each voxel (0 and has_mean 0 where none), as three
+// separable passes over the whole grid (box_x, box_y, box_z; one work-item per voxel, 3D ids x, y, z).
+// Sums of integer values stay exact in float (at most 27 * 65535 < 2^24), so the means are those of a
+// direct 27-voxel sum.
+__kernel void box_x(__global const float* val, __global const uchar* known, __global float* s_out,
+                    __global uchar* c_out, const int nx, const int ny, const int nz) {
+    int x = get_global_id(0), y = get_global_id(1), z = get_global_id(2);
+    long i = ((long)z * ny + y) * nx + x;
     float s = 0.0f;
-    int c = 0;
-    for (int dz = -1; dz <= 1; ++dz)
-        for (int dy = -1; dy <= 1; ++dy)
-            for (int dx = -1; dx <= 1; ++dx) {
-                int xx = x + dx, yy = y + dy, zz = z + dz;
-                if (!inside(xx, yy, zz, nx, ny, nz)) continue;
-                long k = ((long)zz * ny + yy) * nx + xx;
-                if (known[k]) { s += val[k]; c += 1; }
-            }
-    mean[i] = c ? s / (float)c : 0.0f;
-    has_mean[i] = c > 0;
+    uint c = 0;
+    for (int d = -1; d <= 1; ++d) {
+        int xx = x + d;
+        if (xx < 0 || xx >= nx) continue;
+        uchar k = known[i + d];
+        s += k ? val[i + d] : 0.0f;
+        c += k ? 1u : 0u;
+    }
+    s_out[i] = s;
+    c_out[i] = (uchar)c;
+}
+
+// One separable pass along y (stride nx) or z (stride nx ny): sums of the three neighbours' partial sums.
+// With finish = 1 the result is the mean and the has-mean flag.
+__kernel void box_pass(__global const float* s_in, __global const uchar* c_in, __global float* s_out,
+                       __global uchar* c_out, const int nx, const int ny, const int nz, const int axis,
+                       const int finish) {
+    int x = get_global_id(0), y = get_global_id(1), z = get_global_id(2);
+    long i = ((long)z * ny + y) * nx + x;
+    int coord = axis == 1 ? y : z, n = axis == 1 ? ny : nz;
+    long stride = axis == 1 ? (long)nx : (long)nx * ny;
+    float s = 0.0f;
+    uint c = 0;
+    for (int d = -1; d <= 1; ++d) {
+        int cc = coord + d;
+        if (cc < 0 || cc >= n) continue;
+        s += s_in[i + d * stride];
+        c += c_in[i + d * stride];
+    }
+    if (finish) {
+        s_out[i] = c ? s / (float)c : 0.0f;
+        c_out[i] = c > 0;
+    } else {
+        s_out[i] = s;
+        c_out[i] = (uchar)c;
+    }
 }
 
 // Unit gradient (3 floats) and edge strength of the box mean, by central differences where both sides exist,
