@@ -220,6 +220,10 @@ class Reconstructor:
     def finish(self) -> tuple[np.ndarray, np.ndarray]:
         """Final (nz, ny, nx) volume after hole filling and the (nz, ny, nx) uint32 coverage (hit counts).
 
+        Hole filling runs on the reconstruction's backend: on OpenCL, STICK gives the numpy result bit for
+        bit and the gradient-aware fill is within float rounding (at most one grey level); the other
+        elements always run in numpy.
+
         Raises
         ------
         UserError
@@ -233,5 +237,5 @@ class Reconstructor:
             )
         if self.settings.hole_filling:
             acc = self.accumulation()
-            values = fill_holes(values, acc, self.settings.hole_filling)
+            values = fill_holes(values, acc, self.settings.hole_filling, backend=self.backend)
         return values, count
