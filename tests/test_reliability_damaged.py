@@ -341,13 +341,6 @@ def test_devices_and_folders_as_input(
     assert words in r.stderr + r.stdout, r.stderr
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="read_sequence reads a device whole (the sequence itself, or a header's ElementDataFile): "
-    "`mlrecon import-plus` grows memory until it fails (MemoryError under the test's 3 GiB limit; without "
-    "one it takes the machine's RAM). Expected: one sentence 'not a regular file', as run/validate say, "
-    "and a data file read only as far as DimSize needs.",
-)
 @pytest.mark.parametrize("where", ["sequence", "ElementDataFile"])
 def test_import_plus_of_a_device_does_not_hang(tmp_path: Path, where: str) -> None:
     seq = Path("/dev/zero")

@@ -14,12 +14,16 @@ from __future__ import annotations
 
 import bz2
 import gzip
+import io
 import math
+import os
 import re
+import stat
 import zlib
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO, Protocol
 
 import numpy as np
 
@@ -125,6 +129,9 @@ NRRD_FIELDS = {
     "number",
 }
 MAX_FRAMES = 10_000_000
+MAX_HEADER_BYTES = 1 << 30
+_CHUNK = 1 << 20
+_NRRD_END = re.compile(rb"\r?\n\r?\n")
 _FRAME_RE = re.compile(r"^Seq_Frame(\d+)_(.+)$")
 # Header keys the writer derives from the image array; they are not copied from ``header``.
 _MHA_DERIVED = {
@@ -313,6 +320,9 @@ def _floats_or(text: str | None, n: int, default: float) -> np.ndarray:
 def read_sequence(path: str | Path) -> PlusSequence:
     """Read a PLUS sequence file (``.mha``/``.mhd`` MetaImage or ``.nrrd``/``.nhdr`` NRRD).
 
+    Only the header and as many data bytes as the header's sizes need are read, so a file far larger than
+    its header says (or a device named as ``ElementDataFile``) never reads without bound.
+
     Parameters
     ----------
     path : path
@@ -326,25 +336,86 @@ def read_sequence(path: str | Path) -> PlusSequence:
     Raises
     ------
     UserError
-        If the file is missing or its header or data is malformed (one sentence naming file and field).
+        If the file is missing or not a regular file, or its header or data is malformed (one sentence
+        naming file and field).
     """
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError as e:
-        raise UserError(f"{p}: no such sequence file") from e
-    except IsADirectoryError as e:
-        raise UserError(f"{p} is a directory, expected a PLUS sequence file") from e
-    return parse_sequence_bytes(data, name=str(p), base_dir=p.parent, path=p)
+    with _open_regular(p, f"{p}", "sequence file") as f:
+        head = _read_header(f, str(p))
+        return _parse(head, f, str(p), p.parent, p)
 
 
 def parse_sequence_bytes(
     data: bytes, name: str = "<sequence>", base_dir: Path | None = None, path: Path | None = None
 ) -> PlusSequence:
     """Parse a sequence file already in memory; the format is told by its first bytes (``NRRD`` or not)."""
-    if data[:4] == b"NRRD":
-        return _parse_nrrd(data, name, base_dir, path)
-    return _parse_mha(data, name, base_dir, path)
+    return _parse(data, io.BytesIO(data), name, base_dir, path)
+
+
+def _parse(head: bytes, src: BinaryIO, name: str, base_dir: Path | None, path: Path | None) -> PlusSequence:
+    if head[:4] == b"NRRD":
+        return _parse_nrrd(head, src, name, base_dir, path)
+    return _parse_mha(head, src, name, base_dir, path)
+
+
+def _open_regular(p: Path, name: str, kind: str) -> BinaryIO:
+    """Open ``p`` for reading if it is a regular file; anything else is one :class:`UserError` sentence.
+
+    ``name`` starts the sentence (the path, or the header field naming it); ``kind`` is what was expected
+    (``"sequence file"``, ``"data file"``).
+    """
+    try:
+        st = os.stat(p)
+    except FileNotFoundError as e:
+        raise UserError(f"{name}: no such {kind}") from e
+    except OSError as e:
+        raise UserError(f"{name} cannot be read ({e.strerror}), expected a PLUS {kind}") from e
+    if stat.S_ISDIR(st.st_mode):
+        raise UserError(f"{name} is a directory, expected a PLUS {kind}")
+    if not stat.S_ISREG(st.st_mode):
+        raise UserError(f"{name} is not a regular file (a device, pipe or socket), expected a PLUS {kind}")
+    try:
+        return open(p, "rb")  # noqa: SIM115 - returned to the caller's with-block
+    except OSError as e:
+        raise UserError(f"{name} cannot be read ({e.strerror}), expected a PLUS {kind}") from e
+
+
+def _read_header(f: BinaryIO, name: str) -> bytes:
+    """The start of a sequence file up to the end of its header (MetaImage: through the
+    ``ElementDataFile`` line; NRRD: through the first empty line), or the whole file if it has no end.
+
+    Reads in 1 MiB chunks and scans only the new bytes; a header longer than :data:`MAX_HEADER_BYTES`
+    is one :class:`UserError` sentence.
+    """
+    buf = bytearray()
+    scanned = 0  # MetaImage: start of the first line not yet checked
+    nrrd: bool | None = None
+    while True:
+        chunk = f.read(_CHUNK)
+        buf += chunk
+        if nrrd is None and (len(buf) >= 4 or not chunk):
+            nrrd = bytes(buf[:4]) == b"NRRD"
+        if nrrd:
+            m = _NRRD_END.search(buf, max(0, scanned - 3))
+            if m is not None:
+                return bytes(buf[: m.end()])
+            scanned = len(buf)
+        elif nrrd is not None:
+            while True:
+                nl = buf.find(b"\n", scanned)
+                if nl < 0:
+                    break
+                if bytes(buf[scanned:nl]).lstrip().startswith(b"ElementDataFile"):
+                    return bytes(buf[: nl + 1])
+                scanned = nl + 1
+        if not chunk:
+            return bytes(buf)
+        if len(buf) > MAX_HEADER_BYTES:
+            what = "an empty line" if nrrd else "an ElementDataFile line"
+            raise UserError(
+                f"{name}: no end of header ({what}) in the first {MAX_HEADER_BYTES >> 20} MiB, "
+                "expected a PLUS sequence file"
+            )
 
 
 def _split_header(data: bytes, name: str, last_key: bytes) -> tuple[list[str], int]:
@@ -365,7 +436,88 @@ def _split_header(data: bytes, name: str, last_key: bytes) -> tuple[list[str], i
     raise UserError(f"{name}: header has no ElementDataFile field (not a MetaImage sequence file)")
 
 
-def _parse_mha(data: bytes, name: str, base_dir: Path | None, path: Path | None) -> PlusSequence:
+class _Decompressor(Protocol):
+    def decompress(self, data: bytes, max_length: int = ..., /) -> bytes: ...
+
+
+def _read_data(
+    src: BinaryIO,
+    start: int,
+    limit: int | None,
+    nbytes: int,
+    decompressor: Callable[[], _Decompressor] | None,
+) -> tuple[bytes, int, bool]:
+    """Read the image data of a sequence from ``src``, never more than the header's sizes need.
+
+    Parameters
+    ----------
+    src : binary file
+        Positioned anywhere; the data starts at byte ``start``.
+    start : int
+        Offset of the data in ``src``, bytes.
+    limit : int or None
+        Stored bytes available to read (``CompressedDataSize``), or None for up to the end of ``src``.
+    nbytes : int
+        Bytes of pixel data the header's sizes and element type need; output is capped at this.
+    decompressor : callable or None
+        None for raw data; else a factory of zlib/gzip/bz2 decompressor objects.
+
+    Returns
+    -------
+    data : bytes
+        At most ``nbytes`` bytes (fewer if the file or stream ends early).
+    consumed : int
+        Stored bytes read from ``src``.
+    more : bool
+        Compressed data only: the stream decompresses to more than ``nbytes`` (a size mismatch). Raw data
+        beyond ``nbytes`` is not read (MetaIO ignores it too).
+    """
+    src.seek(start)
+    if decompressor is None:
+        want = nbytes if limit is None else min(nbytes, limit)
+        data = src.read(want)
+        return data, len(data), False
+    out = bytearray()
+    consumed = 0
+    d = decompressor()
+    pending = b""
+    cap = nbytes + 1  # one byte more than needed tells a stream that holds more than the header says
+    while len(out) < cap:
+        if not pending:
+            room = _CHUNK if limit is None else min(_CHUNK, limit - consumed)
+            pending = src.read(room) if room > 0 else b""
+            consumed += len(pending)
+        if not pending and not _has_buffered_output(d):
+            break
+        out += d.decompress(pending, cap - len(out))
+        pending = _leftover(d)
+        if getattr(d, "eof", False):
+            pending = bytes(getattr(d, "unused_data", b"")) + pending
+            if not pending.startswith((b"\x1f\x8b", b"BZh")):
+                break  # trailing bytes after the stream, not another gzip/bzip2 member
+            d = decompressor()  # concatenated gzip / bzip2 members
+    return bytes(out[:nbytes]), consumed, len(out) > nbytes
+
+
+def _gzip_decompressor() -> _Decompressor:
+    """A zlib decompressor for one gzip member (``wbits = 16 + 15``)."""
+    return zlib.decompressobj(16 + zlib.MAX_WBITS)
+
+
+def _has_buffered_output(d: _Decompressor) -> bool:
+    """A bz2 decompressor may hold output beyond ``max_length`` while needing no input."""
+    return isinstance(d, bz2.BZ2Decompressor) and not d.needs_input and not d.eof
+
+
+def _leftover(d: _Decompressor) -> bytes:
+    """Input a zlib decompressor did not consume because ``max_length`` was reached."""
+    tail = getattr(d, "unconsumed_tail", b"")
+    return bytes(tail)
+
+
+def _parse_mha(
+    data: bytes, src: BinaryIO, name: str, base_dir: Path | None, path: Path | None
+) -> PlusSequence:
     lines, offset = _split_header(data, name, b"ElementDataFile")
     header: dict[str, str] = {}
     frames: dict[int, dict[str, str]] = {}
@@ -414,34 +566,52 @@ def _parse_mha(data: bytes, name: str, base_dir: Path | None, path: Path | None)
         raise UserError(f"{name}: DimSize {header['DimSize']!r} asks for {nbytes} bytes, more than 16 GiB")
 
     datafile = header.get("ElementDataFile", "LOCAL")
-    if datafile.upper() == "LOCAL":
-        payload = data[offset:]
-    else:
-        if base_dir is None:
-            raise UserError(
-                f"{name}: ElementDataFile {datafile!r} names a separate file but none can be read"
-            )
-        dpath = base_dir / datafile
-        try:
-            payload = dpath.read_bytes()
-        except OSError as e:
-            raise UserError(f"{name}: ElementDataFile {datafile!r} cannot be read ({dpath})") from e
-    if _bool(header.get("CompressedData", "False")) and nbytes > 0:
-        csize = _int(header, "CompressedDataSize", name, default=len(payload))
-        if csize < 0:
-            raise UserError(f"{name}: CompressedDataSize is {csize}, expected a byte count")
-        try:
-            payload = zlib.decompressobj().decompress(payload[:csize], nbytes)
-        except zlib.error as e:
-            raise UserError(
-                f"{name}: CompressedData is True but the image data is not valid zlib ({e})"
-            ) from e
-    images = _array_from(payload, dtype, count, shape, name, "image data")
+    compressed = _bool(header.get("CompressedData", "False")) and nbytes > 0
+    limit: int | None = None
+    if compressed and "CompressedDataSize" in header:
+        limit = _int(header, "CompressedDataSize", name, default=0)
+        if limit < 0:
+            raise UserError(f"{name}: CompressedDataSize is {limit}, expected a byte count")
+    inflate = zlib.decompressobj if compressed else None
+    what = "image data" if not compressed else "decompressed image data"
+    try:
+        if datafile.upper() == "LOCAL":
+            payload, stored, more = _read_data(src, offset, limit, nbytes, inflate)
+        else:
+            if base_dir is None:
+                raise UserError(
+                    f"{name}: ElementDataFile {datafile!r} names a separate file but none can be read"
+                )
+            dpath = base_dir / datafile
+            what = f"ElementDataFile {datafile!r} ({'decompressed ' if compressed else ''}data)"
+            label = f"{name}: ElementDataFile {datafile!r} ({dpath})"
+            with _open_regular(dpath, label, "data file") as df:
+                try:
+                    payload, stored, more = _read_data(df, 0, limit, nbytes, inflate)
+                except OSError as e:
+                    raise UserError(f"{label} cannot be read ({e.strerror})") from e
+    except zlib.error as e:
+        raise UserError(f"{name}: CompressedData is True but the image data is not valid zlib ({e})") from e
+    if limit is not None and len(payload) < nbytes:
+        where = "follow the header" if datafile.upper() == "LOCAL" else f"are in {datafile!r}"
+        found = f"only {stored} compressed bytes {where}, which" if stored < limit else "those bytes"
+        raise UserError(
+            f"{name}: CompressedDataSize is {limit} but {found} decompress to {len(payload)} of the "
+            f"{nbytes} bytes DimSize/ElementType need"
+        )
+    if more:
+        raise UserError(
+            f"{name}: the compressed image data decompresses to more than the {nbytes} bytes "
+            f"DimSize {header['DimSize']!r} and ElementType {etype} need"
+        )
+    images = _array_from(payload, dtype, count, shape, name, what)
     fields = _frames_list(frames, nframes, name)
     return PlusSequence(images, fields, header, path, "mha")
 
 
-def _parse_nrrd(data: bytes, name: str, base_dir: Path | None, path: Path | None) -> PlusSequence:
+def _parse_nrrd(
+    data: bytes, src: BinaryIO, name: str, base_dir: Path | None, path: Path | None
+) -> PlusSequence:
     # The header ends at the first empty line.
     m = re.search(rb"\r?\n\r?\n", data)
     if m is None:
@@ -501,32 +671,50 @@ def _parse_nrrd(data: bytes, name: str, base_dir: Path | None, path: Path | None
     if nbytes > 1 << 34:
         raise UserError(f"{name}: NRRD sizes {header['sizes']!r} ask for {nbytes} bytes, more than 16 GiB")
     datafile = header.get("data file", header.get("datafile"))
+    enc = header.get("encoding", "raw").lower()
+    inflate: Callable[[], _Decompressor] | None
+    if enc in ("gzip", "gz"):
+        inflate = _gzip_decompressor
+    elif enc in ("bzip2", "bz2"):
+        inflate = bz2.BZ2Decompressor
+    elif enc == "raw":
+        inflate = None
+    else:
+        raise UserError(f"{name}: NRRD encoding {enc!r} is not raw, gzip or bzip2")
+    skip = _int(header, "byte skip", name, default=0) if enc == "raw" and "byte skip" in header else 0
+    if skip < -1:
+        raise UserError(f"{name}: NRRD byte skip is {skip}, expected -1 or a byte count")
+    what = "NRRD data"
+
+    def payload_of(f: BinaryIO, start: int) -> bytes:
+        if skip == -1:
+            end = f.seek(0, io.SEEK_END)
+            start = max(start, end - nbytes)
+        else:
+            start += skip
+        if nbytes == 0:
+            return b""
+        try:
+            data, _, more = _read_data(f, start, None, nbytes, inflate)
+        except (OSError, EOFError, ValueError, zlib.error) as e:
+            raise UserError(f"{name}: NRRD data is not valid {enc} ({e})") from e
+        if more:
+            raise UserError(
+                f"{name}: the {enc} NRRD data decompresses to more than the {nbytes} bytes "
+                f"sizes {header['sizes']!r} and type {tname!r} need"
+            )
+        return data
+
     if datafile:
         if base_dir is None:
             raise UserError(f"{name}: NRRD 'data file' {datafile!r} is detached but cannot be read")
-        try:
-            payload = (base_dir / datafile).read_bytes()
-        except OSError as e:
-            raise UserError(f"{name}: NRRD 'data file' {datafile!r} cannot be read") from e
+        dpath = base_dir / datafile
+        what = f"NRRD 'data file' {datafile!r}"
+        with _open_regular(dpath, f"{name}: NRRD 'data file' {datafile!r} ({dpath})", "data file") as df:
+            payload = payload_of(df, 0)
     else:
-        payload = data[offset:]
-    enc = header.get("encoding", "raw").lower()
-    try:
-        if enc in ("gzip", "gz"):
-            payload = gzip.decompress(payload) if nbytes else b""
-        elif enc in ("bzip2", "bz2"):
-            payload = bz2.decompress(payload) if nbytes else b""
-        elif enc != "raw":
-            raise UserError(f"{name}: NRRD encoding {enc!r} is not raw, gzip or bzip2")
-    except (OSError, EOFError, ValueError, zlib.error) as e:
-        raise UserError(f"{name}: NRRD data is not valid {enc} ({e})") from e
-    if enc == "raw" and "byte skip" in header:
-        skip = _int(header, "byte skip", name, default=0)
-        if skip == -1:
-            payload = payload[len(payload) - nbytes :] if nbytes else b""
-        elif skip > 0:
-            payload = payload[skip:]
-    images = _array_from(payload, dtype, count, shape, name, "NRRD data")
+        payload = payload_of(src, offset)
+    images = _array_from(payload, dtype, count, shape, name, what)
     fields = _frames_list(frames, nframes, name)
     return PlusSequence(images, fields, header, path, "nrrd")
 
