@@ -1,16 +1,25 @@
-"""Fuzz the MCAP message decoders and the MCAP reader (hypothesis): zero unhandled exceptions expected.
+"""Every fuzz campaign of issue 8 (hypothesis), 10,000 cases each: zero unhandled exceptions expected.
 
-Two campaigns, 10,000 cases each (``--quick``: 500; ``-o cases=N`` to choose):
+``mlrecon bench fuzz [--quick] [--json] [-o cases=N] [-o only=NAME,...]`` (``--quick``: 500 cases;
+``mlrecon bench fuzz_all`` is an alias). Campaigns:
 
-* ``decoders``: :func:`mlrecon.runtime.messages.decode` on bytes per schema, half random bytes, half a valid
-  encoding with bytes flipped, cut or inserted. Allowed outcome: a payload or ``messages.DecodeError``.
-* ``reader``: a small valid recording (several chunks, metadata, two channels, with or without summary)
-  mutated (truncation, flipped bytes, overwritten spans, inserted/deleted spans), then opened, replayed
-  decoded (non-strict) and inspected. Allowed outcome: messages (with warnings) or one ``UserError``.
+* ``mcap_decoders`` (:func:`fuzz_decoders`): :func:`mlrecon.runtime.messages.decode` on bytes per schema,
+  half random bytes, half a valid encoding with bytes flipped, cut or inserted. Allowed outcome: a payload
+  or ``messages.DecodeError``.
+* ``mcap_reader`` (:func:`fuzz_reader`): a small valid recording (several chunks, metadata, two channels,
+  with or without summary) mutated (truncation, flipped bytes, overwritten spans, inserted/deleted spans),
+  then opened, replayed decoded (non-strict) and inspected. Allowed outcome: messages (with warnings) or
+  one ``UserError``.
+* ``graph_loader``: :func:`mlrecon.runtime.graph_fuzz.fuzz_loader` (graph texts loaded, ``--set`` and
+  validated against the built-in registry). Allowed outcome: a graph or located one-line problems.
+* ``plus_sequence``: :func:`mlrecon.io.plus_fuzz.fuzz_sequence_parser` (random and mutated MetaImage /
+  NRRD sequence files). Allowed outcome: a parsed sequence or one one-line ``UserError``.
 
-Anything else (and any case slower than 5 s, as a hang) counts as unhandled. The helpers
-:func:`fuzz_decoders`, :func:`fuzz_reader`, :func:`sample_payloads` and :func:`sample_recording` are reused
-by ``tests/test_messages_fuzz.py``.
+Anything else, and in the MCAP campaigns any case slower than 5 s (a hang), counts as unhandled. The result
+has, per campaign, ``cases``, ``unhandled``, ``seconds`` and the campaign's own counts; ``ok`` is true when
+every campaign has zero unhandled. There is no baseline: the number that matters is the unhandled count.
+The helpers :func:`fuzz_decoders`, :func:`fuzz_reader`, :func:`sample_payloads` and
+:func:`sample_recording` are reused by ``tests/test_messages_fuzz.py``.
 """
 
 from __future__ import annotations
@@ -31,7 +40,9 @@ from mlrecon.cli.inspect import summarize
 from mlrecon.errors import UserError
 from mlrecon.io.mcap_io import Recorder, read
 from mlrecon.io.mcap_recover import McapSource, RecordingWarning
+from mlrecon.io.plus_fuzz import fuzz_sequence_parser
 from mlrecon.runtime import messages as m
+from mlrecon.runtime.graph_fuzz import fuzz_loader
 
 SLOW_CASE_S = 5.0
 
@@ -117,7 +128,7 @@ def _run_given(strategy: st.SearchStrategy[Any], n: int, body: Callable[[Any], N
 def fuzz_decoders(cases: int) -> dict[str, Any]:
     """Decode ``cases`` byte strings spread over every schema; returns counts and the first failures."""
     schemas = sorted(m.BY_SCHEMA)
-    valid = {}
+    valid: dict[str, bytes] = {}
     for p in sample_payloads():
         name, data, _ = m.encode(p, 123)
         valid.setdefault(name, data)
@@ -214,18 +225,58 @@ def fuzz_reader(cases: int, workdir: Path | None = None) -> dict[str, Any]:
     return {**counts, "max_case_s": max_s, "failures": failures}
 
 
+def _decoders(cases: int) -> dict[str, Any]:
+    r = fuzz_decoders(cases)
+    return {**r, "unhandled": r["unhandled"] + r["slow"]}
+
+
+def _reader(cases: int) -> dict[str, Any]:
+    r = fuzz_reader(cases)
+    return {**r, "unhandled": r["unhandled"] + r["slow"]}
+
+
+def _graph(cases: int) -> dict[str, Any]:
+    return fuzz_loader(cases)
+
+
+def _plus(cases: int) -> dict[str, Any]:
+    r = dict(fuzz_sequence_parser(cases, seed=0))
+    r["unhandled"] = r.pop("failures")
+    r["failures"] = r.pop("examples")
+    return r
+
+
+CAMPAIGNS: dict[str, Callable[[int], dict[str, Any]]] = {
+    "mcap_decoders": _decoders,
+    "mcap_reader": _reader,
+    "graph_loader": _graph,
+    "plus_sequence": _plus,
+}
+
+
 def run(options: dict[str, Any]) -> dict[str, Any]:
-    """Run both campaigns; ``ok`` is true when nothing was unhandled or slow."""
+    """Run the chosen campaigns (``-o only=a,b``; all by default), ``-o cases=N`` each.
+
+    Returns
+    -------
+    dict
+        ``ok``, ``cases_per_campaign``, ``unhandled_total`` and ``campaigns``: per campaign its counts,
+        ``unhandled`` and ``seconds``.
+    """
     cases = int(options.get("cases", 500 if options.get("quick") else 10_000))
-    t0 = time.perf_counter()
-    dec = fuzz_decoders(cases)
-    t1 = time.perf_counter()
-    rdr = fuzz_reader(cases)
-    t2 = time.perf_counter()
-    ok = dec["unhandled"] == 0 and rdr["unhandled"] == 0 and dec["slow"] == 0 and rdr["slow"] == 0
+    only = [c for c in str(options.get("only", "")).split(",") if c] or list(CAMPAIGNS)
+    unknown = [c for c in only if c not in CAMPAIGNS]
+    if unknown:
+        raise UserError(f"-o only={','.join(unknown)}: unknown campaign; choose from {', '.join(CAMPAIGNS)}")
+    results: dict[str, Any] = {}
+    for name in only:
+        t0 = time.perf_counter()
+        r = CAMPAIGNS[name](cases)
+        results[name] = {**r, "seconds": round(time.perf_counter() - t0, 2)}
+    total = sum(int(r["unhandled"]) for r in results.values())
     return {
-        "ok": ok,
+        "ok": total == 0,
         "cases_per_campaign": cases,
-        "decoders": {**dec, "seconds": round(t1 - t0, 2)},
-        "reader": {**rdr, "seconds": round(t2 - t1, 2)},
+        "unhandled_total": total,
+        "campaigns": results,
     }
