@@ -341,8 +341,11 @@ def read_sequence(path: str | Path) -> PlusSequence:
     """
     p = Path(path)
     with _open_regular(p, f"{p}", "sequence file") as f:
-        head = _read_header(f, str(p))
-        return _parse(head, f, str(p), p.parent, p)
+        try:
+            head = _read_header(f, str(p))
+            return _parse(head, f, str(p), p.parent, p)
+        except OSError as e:
+            raise UserError(f"{p} cannot be read ({e.strerror or e}), expected a PLUS sequence file") from e
 
 
 def parse_sequence_bytes(
@@ -695,7 +698,7 @@ def _parse_nrrd(
         if nbytes == 0:
             return b""
         try:
-            data, _, more = _read_data(f, start, None, nbytes, inflate)
+            out, _, more = _read_data(f, start, None, nbytes, inflate)
         except (OSError, EOFError, ValueError, zlib.error) as e:
             raise UserError(f"{name}: NRRD data is not valid {enc} ({e})") from e
         if more:
@@ -703,7 +706,7 @@ def _parse_nrrd(
                 f"{name}: the {enc} NRRD data decompresses to more than the {nbytes} bytes "
                 f"sizes {header['sizes']!r} and type {tname!r} need"
             )
-        return data
+        return out
 
     if datafile:
         if base_dir is None:
