@@ -181,21 +181,33 @@ __kernel void gradient_layer(__global const float* val_in, __global const uchar*
     have_out[i] = have_in[i];
     if (have_in[i]) return;
     float gx = grad[4 * j], gy = grad[4 * j + 1], gz = grad[4 * j + 2], st = grad[4 * j + 3];
+    // The weight of offset -d equals that of d bit for bit (IEEE negation is exact and rounding symmetric),
+    // so one exp serves both; the sums then run in the reference's neighbour order.
+    float w[27];
+    long k_of[27];
+    for (int n = 0; n < 13; ++n) {
+        int dx = n % 3 - 1, dy = (n / 3) % 3 - 1, dz = n / 9 - 1;
+        int a = inside(x + dx, y + dy, z + dz, nx, ny, nz), b = inside(x - dx, y - dy, z - dz, nx, ny, nz);
+        long ka = i + ((long)dz * ny + dy) * nx + dx, kb = i - (((long)dz * ny + dy) * nx + dx);
+        a = a && have_in[ka];
+        b = b && have_in[kb];
+        k_of[n] = ka;
+        k_of[26 - n] = kb;
+        float e = 0.0f;
+        if (a || b) {
+            float d2 = (float)(dx * dx + dy * dy + dz * dz);
+            float along = gz * dz + gy * dy + gx * dx;
+            e = exp(-anisotropy * st * along * along / d2) / d2;
+        }
+        w[n] = a ? e : -1.0f;
+        w[26 - n] = b ? e : -1.0f;
+    }
     float sw = 0.0f, sv = 0.0f;
-    for (int dz = -1; dz <= 1; ++dz)
-        for (int dy = -1; dy <= 1; ++dy)
-            for (int dx = -1; dx <= 1; ++dx) {
-                if (!dx && !dy && !dz) continue;
-                int xx = x + dx, yy = y + dy, zz = z + dz;
-                if (!inside(xx, yy, zz, nx, ny, nz)) continue;
-                long k = ((long)zz * ny + yy) * nx + xx;
-                if (!have_in[k]) continue;
-                float d2 = (float)(dx * dx + dy * dy + dz * dz);
-                float along = gz * dz + gy * dy + gx * dx;
-                float w = exp(-anisotropy * st * along * along / d2) / d2;
-                sw += w;
-                sv += w * val_in[k];
-            }
+    for (int n = 0; n < 27; ++n) {
+        if (n == 13 || w[n] < 0.0f) continue;
+        sw += w[n];
+        sv += w[n] * val_in[k_of[n]];
+    }
     if (sw > 0.0f) {
         val_out[i] = sv / sw;
         have_out[i] = 2;  // filled in this layer
