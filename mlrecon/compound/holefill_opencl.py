@@ -60,11 +60,13 @@ def band(known: np.ndarray, radius: int, *, holes_only: bool = True) -> np.ndarr
     ndarray
         (K,) uint32 ascending flat indices.
     """
-    k8 = np.ascontiguousarray(known, np.uint8)
-    near = ndimage.maximum_filter(k8, size=2 * int(radius) + 1, mode="constant", cval=0) if radius > 0 else k8
-    sel = near.astype(bool, copy=False)
-    if holes_only:
-        sel = sel & ~known.astype(bool, copy=False)
+    k8 = np.ascontiguousarray(known, bool).view(np.uint8)
+    if radius <= 0:
+        sel = k8 if not holes_only else np.zeros_like(k8)
+    else:
+        sel = ndimage.maximum_filter(k8, size=2 * int(radius) + 1, mode="constant", cval=0)
+        if holes_only:
+            np.subtract(sel, k8, out=sel)  # the dilation contains the known voxels: 1 - 1 = 0 there
     return np.flatnonzero(sel).astype(np.uint32)
 
 
