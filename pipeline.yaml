@@ -4,7 +4,9 @@
 # Swap a stage by editing its `uses:` line (`mlrecon stages` lists them), or override any param with
 # `--set STAGE.PARAM=VALUE`; `--set probe.mesh=FILE.stl` retargets the whole tracking chain to another probe.
 seed: 0
-# probe: {mesh: FILE.stl}   # the probe's CAD model (mm); unset: the generated default linear probe
+# probe:
+#   mesh: FILE.stl        # the probe's CAD model (mm); unset: the generated default linear probe
+#   mesh_frame: auto      # auto: find the transducer face from the shape; as-is: the STL is already in {P}
 record: all
 
 stages:
