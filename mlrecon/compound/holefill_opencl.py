@@ -31,7 +31,7 @@ def _kernels(val_t: str) -> dict[str, Any]:
     ctx, _ = _context()
     src = resources.files("mlrecon.kernels").joinpath("holefill.cl").read_text()
     prg = cl.Program(ctx, src).build(options=[f"-DVAL_T={val_t}"])
-    names = ("stick", "box_x", "box_pass", "gradient", "gradient_layer", "gather")
+    names = ("stick", "to_float", "box_x", "box_pass", "gradient", "gradient_layer", "gather")
     return {n: cl.Kernel(prg, n) for n in names}
 
 
@@ -171,8 +171,7 @@ def gradient_aware_fill_sparse(
     """
     import pyopencl as cl
 
-    _check(volume)
-    k = _kernels("float")
+    k = _kernels(_check(volume))
     ctx, q = _context()
     mf = cl.mem_flags
     nz, ny, nx = volume.shape
@@ -182,11 +181,12 @@ def gradient_aware_fill_sparse(
     if idx.size == 0:
         return np.zeros(0, np.uint32), np.zeros(0, volume.dtype)
     pad = _pad(idx)
-    val = np.ascontiguousarray(volume, np.float32)
     k8 = kn.view(np.uint8)
-    v0 = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=val)
+    v0 = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n)
+    v1 = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n)
+    vb = _buffer(ctx, volume)
+    k["to_float"](q, (n,), None, vb, v0, v1)
     h0 = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=k8)
-    v1 = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=val)
     h1 = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=k8)
     ib = _buffer(ctx, pad)
     loc = (LOCAL,)

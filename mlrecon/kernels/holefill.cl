@@ -95,6 +95,14 @@ __kernel void stick(__global const VAL_T* vol, __global const uchar* known, __gl
     filled[j] = (uchar)ok;
 }
 
+// The volume as float into both buffers of a layer pair (the gradient-aware fill works in float).
+__kernel void to_float(__global const VAL_T* vol, __global float* a, __global float* b) {
+    size_t i = get_global_id(0);
+    float v = (float)vol[i];
+    a[i] = v;
+    b[i] = v;
+}
+
 // Mean of the known values in the 3x3x3 box around each voxel (0 and has_mean 0 where none), as three
 // separable passes over the whole grid (box_x, box_y, box_z; one work-item per voxel, 3D ids x, y, z).
 // Sums of integer values stay exact in float (at most 27 * 65535 < 2^24), so the means are those of a
