@@ -11,6 +11,7 @@ the output, for callers to keep them marked missing.
 from __future__ import annotations
 
 import dataclasses
+from typing import Protocol
 
 import numpy as np
 
@@ -100,6 +101,25 @@ def median_filter(T: np.ndarray, valid: np.ndarray, window: int = 15) -> np.ndar
     return out
 
 
+class _CausalPoseFilter(Protocol):
+    """A filter fed one pose (or None when missing) at a time, in time order."""
+
+    def step(self, t: float, T: np.ndarray | None) -> np.ndarray | None: ...
+
+
+def _run_causal(f: _CausalPoseFilter, t: np.ndarray, T: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Step a causal pose filter over a sequence: t (N,) s, T (N, 4, 4), valid (N,) -> (N, 4, 4).
+
+    Frames the filter returns None for (nothing yet to report) keep their input pose.
+    """
+    out = np.array(T, float, copy=True)
+    for i in range(len(t)):
+        r = f.step(float(t[i]), T[i] if valid[i] else None)
+        if r is not None:
+            out[i] = r
+    return out
+
+
 @dataclasses.dataclass
 class KalmanParams:
     """Constant-velocity Kalman filter noise levels (defaults tuned for APE / ARE on simulated free scans
@@ -186,13 +206,7 @@ def kalman_filter(
     t: np.ndarray, T: np.ndarray, valid: np.ndarray, params: KalmanParams | None = None
 ) -> np.ndarray:
     """Run :class:`ConstantVelocityKalman` over a sequence: t (N,) s, T (N, 4, 4), valid (N,) -> (N, 4, 4)."""
-    f = ConstantVelocityKalman(params)
-    out = np.array(T, float, copy=True)
-    for i in range(len(t)):
-        r = f.step(float(t[i]), T[i] if valid[i] else None)
-        if r is not None:
-            out[i] = r
-    return out
+    return _run_causal(ConstantVelocityKalman(params), t, T, valid)
 
 
 @dataclasses.dataclass
@@ -260,10 +274,4 @@ def one_euro_filter(
     t: np.ndarray, T: np.ndarray, valid: np.ndarray, params: OneEuroParams | None = None
 ) -> np.ndarray:
     """Run :class:`OneEuro` over a sequence: t (N,) s, T (N, 4, 4), valid (N,) -> (N, 4, 4)."""
-    f = OneEuro(params)
-    out = np.array(T, float, copy=True)
-    for i in range(len(t)):
-        r = f.step(float(t[i]), T[i] if valid[i] else None)
-        if r is not None:
-            out[i] = r
-    return out
+    return _run_causal(OneEuro(params), t, T, valid)
