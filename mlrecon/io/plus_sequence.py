@@ -556,17 +556,9 @@ def _parse_mha(
     dtype = np.dtype(MET_TYPES[etype]).newbyteorder(">" if msb else "<")
     if ndims == 2:
         dims = [*dims, 1]
-    nframes = dims[-1]
-    if nframes > MAX_FRAMES:
-        raise UserError(
-            f"{name}: {nframes} frames (last size of the image dimensions), at most {MAX_FRAMES} supported"
-        )
-    frame_shape = tuple(reversed(dims[:-1]))
-    shape = (nframes, *frame_shape) + ((ncomp,) if ncomp > 1 else ())
-    count = math.prod(shape)
-    nbytes = count * dtype.itemsize
-    if nbytes > 1 << 34:
-        raise UserError(f"{name}: DimSize {header['DimSize']!r} asks for {nbytes} bytes, more than 16 GiB")
+    nframes, shape, count, nbytes = _frame_layout(
+        dims, ncomp, dtype, name, f"DimSize {header['DimSize']!r} asks"
+    )
 
     datafile = header.get("ElementDataFile", "LOCAL")
     compressed = _bool(header.get("CompressedData", "False")) and nbytes > 0
@@ -662,17 +654,9 @@ def _parse_nrrd(
         dims = [*dims, 1]
     endian = header.get("endian", "little")
     dtype = np.dtype(NRRD_TYPES[tname]).newbyteorder(">" if endian == "big" else "<")
-    nframes = dims[-1]
-    if nframes > MAX_FRAMES:
-        raise UserError(
-            f"{name}: {nframes} frames (last size of the image dimensions), at most {MAX_FRAMES} supported"
-        )
-    frame_shape = tuple(reversed(dims[:-1]))
-    shape = (nframes, *frame_shape) + ((ncomp,) if ncomp > 1 else ())
-    count = math.prod(shape)
-    nbytes = count * dtype.itemsize
-    if nbytes > 1 << 34:
-        raise UserError(f"{name}: NRRD sizes {header['sizes']!r} ask for {nbytes} bytes, more than 16 GiB")
+    nframes, shape, count, nbytes = _frame_layout(
+        dims, ncomp, dtype, name, f"NRRD sizes {header['sizes']!r} ask"
+    )
     datafile = header.get("data file", header.get("datafile"))
     enc = header.get("encoding", "raw").lower()
     inflate: Callable[[], _Decompressor] | None
@@ -720,6 +704,49 @@ def _parse_nrrd(
     images = _array_from(payload, dtype, count, shape, name, what)
     fields = _frames_list(frames, nframes, name)
     return PlusSequence(images, fields, header, path, "nrrd")
+
+
+def _frame_layout(
+    dims: list[int], ncomp: int, dtype: np.dtype, name: str, sizes: str
+) -> tuple[int, tuple[int, ...], int, int]:
+    """Array layout of a sequence's image data, checked against the size limits.
+
+    Parameters
+    ----------
+    dims : list of int
+        Image dimensions as the header lists them, fastest first, the frame count last (at least 2 entries).
+    ncomp : int
+        Components per pixel (the array gets a last axis of that length when above 1).
+    dtype : np.dtype
+        Element type, with its byte order.
+    name : str
+        File name for the error messages.
+    sizes : str
+        The size field as the messages quote it, with its verb (``"DimSize '4 4 2' asks"``).
+
+    Returns
+    -------
+    nframes : int
+        Number of frames.
+    shape : tuple of int
+        ``(nframes, ..., rows, columns[, ncomp])`` array shape.
+    count : int
+        Number of elements.
+    nbytes : int
+        Bytes of image data.
+    """
+    nframes = dims[-1]
+    if nframes > MAX_FRAMES:
+        raise UserError(
+            f"{name}: {nframes} frames (last size of the image dimensions), at most {MAX_FRAMES} supported"
+        )
+    frame_shape = tuple(reversed(dims[:-1]))
+    shape = (nframes, *frame_shape) + ((ncomp,) if ncomp > 1 else ())
+    count = math.prod(shape)
+    nbytes = count * dtype.itemsize
+    if nbytes > 1 << 34:
+        raise UserError(f"{name}: {sizes} for {nbytes} bytes, more than 16 GiB")
+    return nframes, shape, count, nbytes
 
 
 def _array_from(
