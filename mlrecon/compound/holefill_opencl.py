@@ -177,10 +177,8 @@ def gradient_aware_fill_sparse(
     nz, ny, nx = volume.shape
     n = volume.size
     kn = np.ascontiguousarray(known, bool)
-    idx = band(kn, int(max_distance))
-    if idx.size == 0:
+    if not kn.any() or kn.all():
         return np.zeros(0, np.uint32), np.zeros(0, volume.dtype)
-    pad = _pad(idx)
     k8 = kn.view(np.uint8)
     v0 = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n)
     v1 = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n)
@@ -188,19 +186,25 @@ def gradient_aware_fill_sparse(
     k["to_float"](q, (n,), None, vb, v0, v1)
     h0 = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=k8)
     h1 = cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=k8)
-    ib = _buffer(ctx, pad)
-    loc = (LOCAL,)
     mean = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n)
     has = cl.Buffer(ctx, mf.READ_WRITE, size=n)
     s2 = cl.Buffer(ctx, mf.READ_WRITE, size=4 * n)
     c2 = cl.Buffer(ctx, mf.READ_WRITE, size=n)
-    grad = cl.Buffer(ctx, mf.READ_WRITE, size=16 * pad.size)
     dims = (np.int32(nx), np.int32(ny), np.int32(nz))
     g3 = (nx, ny, nz)
-    # 3x3x3 box mean of the known data: separable passes x, y, z (mean / has end in the first pair)
+    # 3x3x3 box mean of the known data: separable passes x, y, z (mean / has end in the first pair); the
+    # device runs them while the host lists the band.
     k["box_x"](q, g3, None, v0, h0, mean, has, *dims)
     k["box_pass"](q, g3, None, mean, has, s2, c2, *dims, np.int32(1), np.int32(0))
     k["box_pass"](q, g3, None, s2, c2, mean, has, *dims, np.int32(2), np.int32(1))
+    q.flush()
+    idx = band(kn, int(max_distance))
+    if idx.size == 0:
+        return np.zeros(0, np.uint32), np.zeros(0, volume.dtype)
+    pad = _pad(idx)
+    ib = _buffer(ctx, pad)
+    loc = (LOCAL,)
+    grad = cl.Buffer(ctx, mf.READ_WRITE, size=16 * pad.size)
     k["gradient"](q, (pad.size,), loc, mean, has, ib, grad, *dims, np.float32(edge_scale))
     changed = cl.Buffer(ctx, mf.READ_WRITE, size=4)
     flag = np.zeros(1, np.uint32)
