@@ -480,14 +480,9 @@ class McapSource:
         while pos < self.size:
             rec = self._record_at(f, pos)
             if rec is None:
-                nxt = self._resync(f, pos + 1)
+                nxt = self._skip_damaged(f, pos)
                 if nxt is None:
-                    self.report.tail_lost_bytes = self.size - pos
                     break
-                self.report.skipped_records += 1
-                self.report.warn(
-                    f"{self.path}: {nxt - pos} damaged bytes at offset {pos} skipped", detail=True
-                )
                 pos = nxt
                 continue
             op, length = rec
@@ -532,14 +527,9 @@ class McapSource:
                 end_of_data = True
                 break
             elif op == 0 or op > 0x7F:
-                nxt = self._resync(f, pos + 1)
+                nxt = self._skip_damaged(f, pos)
                 if nxt is None:
-                    self.report.tail_lost_bytes = self.size - pos
                     break
-                self.report.skipped_records += 1
-                self.report.warn(
-                    f"{self.path}: {nxt - pos} damaged bytes at offset {pos} skipped", detail=True
-                )
                 pos = nxt
                 continue
             pos += 9 + length
@@ -573,6 +563,19 @@ class McapSource:
             return True
         rec = self._record_at(f, nxt)
         return rec is not None and OP_HEADER <= rec[0] <= OP_DATA_END
+
+    def _skip_damaged(self, f: IO[bytes], pos: int) -> int | None:
+        """Skip damaged bytes at ``pos``: the next well-formed chunk's offset (reported as skipped), or None.
+
+        None means no chunk follows; the bytes from ``pos`` to the end are then reported as lost.
+        """
+        nxt = self._resync(f, pos + 1)
+        if nxt is None:
+            self.report.tail_lost_bytes = self.size - pos
+            return None
+        self.report.skipped_records += 1
+        self.report.warn(f"{self.path}: {nxt - pos} damaged bytes at offset {pos} skipped", detail=True)
+        return nxt
 
     def _resync(self, f: IO[bytes], start: int) -> int | None:
         """Offset of the next well-formed chunk record at or after ``start``, or None."""
