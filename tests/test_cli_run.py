@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import KillLiveRun
 from mcap.reader import make_reader
 from test_scheduler import digests, make_recording
 
@@ -210,29 +211,11 @@ def test_signal_finishes_the_recording(tmp_path: Path, sig: int, code: int) -> N
     assert {"/camera/color", "/camera/depth", "/slow", "/runtime/stats"} <= topics
 
 
-def test_sigkill_loses_at_most_about_a_second(tmp_path: Path) -> None:
+def test_sigkill_loses_at_most_about_a_second(tmp_path: Path, kill_live_run: KillLiveRun) -> None:
     from mlrecon.io.mcap_io import read_raw
 
-    g = write(tmp_path, LIVE)
     out = tmp_path / "killed.mcap"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mlrecon", "run", str(g), "--live", "--no-input", "--output", str(out)],
-        cwd=tmp_path,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not out.exists():
-            time.sleep(0.02)
-        t_open = time.monotonic()
-        time.sleep(2.0)
-        proc.kill()
-        t_kill = time.monotonic()
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    t_open, t_kill = kill_live_run(write(tmp_path, LIVE), out, tmp_path, 2.0)
     with pytest.warns(Warning, match="no readable summary"):
         last = max(t for topic, _s, t, _d in read_raw(out) if topic == "/camera/color")
     # log time runs with the wall clock from the start of the run (after the file was opened)

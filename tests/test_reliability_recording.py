@@ -14,11 +14,11 @@ import json
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import KillLiveRun
 from mcap.reader import make_reader
 
 from mlrecon.cli import main
@@ -63,27 +63,9 @@ def cli(*args: str | Path, cwd: Path) -> subprocess.CompletedProcess[str]:
     return r
 
 
-def test_sigkilled_recording_is_inspected_and_replayed(tmp_path: Path) -> None:
+def test_sigkilled_recording_is_inspected_and_replayed(tmp_path: Path, kill_live_run: KillLiveRun) -> None:
     out = tmp_path / "killed.mcap"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "mlrecon", "run", str(write(tmp_path, LIVE)), "--live", "--no-input"]
-        + ["--output", str(out)],
-        cwd=tmp_path,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not out.exists():
-            time.sleep(0.02)
-        t_open = time.monotonic()
-        time.sleep(2.5)
-        proc.kill()
-        t_kill = time.monotonic()
-        proc.wait(timeout=10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    t_open, t_kill = kill_live_run(write(tmp_path, LIVE), out, tmp_path, 2.5)
     assert not out.read_bytes().endswith(b"\x89MCAP0\r\n")  # really killed: no footer, no closing magic
 
     r = cli("inspect", out, "--json", cwd=tmp_path)
