@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import yaml
 
@@ -35,6 +36,7 @@ _SAFE_SCALAR_TAGS = {
 }
 
 Path_ = tuple[Any, ...]
+_V = TypeVar("_V")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -311,6 +313,43 @@ def _mapping(doc: Document, path: Path_, value: Any, what: str, problems: list[P
     return value
 
 
+def _per_port(
+    doc: Document,
+    path: Path_,
+    raw: dict[Any, Any],
+    key: str,
+    problems: list[Problem],
+    accept: Callable[[Any], bool],
+    message: str,
+    convert: Callable[[Any], _V],
+) -> dict[str, _V]:
+    """A stage's per-port setting ``key`` (a mapping port -> value), every value checked.
+
+    Parameters
+    ----------
+    raw : dict
+        The stage's entry in the graph file; ``path`` is its position.
+    accept : callable
+        True for a valid value.
+    message : str
+        The problem for a rejected value, a format string with ``{port!r}`` and ``{value!r}``.
+    convert : callable
+        Applied to each accepted value.
+
+    Returns
+    -------
+    dict
+        Accepted values by port name; each rejected one is a problem in ``problems`` instead.
+    """
+    out: dict[str, _V] = {}
+    for port, value in _mapping(doc, path + (key,), raw.get(key), key, problems).items():
+        if not accept(value):
+            problems.append(Problem(doc.loc(path + (key, port)), message.format(port=port, value=value)))
+        else:
+            out[str(port)] = convert(value)
+    return out
+
+
 def _check_settings(doc: Document, settings: dict[Any, Any], problems: list[Problem]) -> None:
     for key in settings:
         if not isinstance(key, str):
@@ -390,39 +429,38 @@ def _stage_spec(doc: Document, i: int, raw: Any, problems: list[Problem]) -> Sta
                 Problem(doc.loc(path + ("params", k), key=True), f"param name {k!r} must be a string")
             )
             del params[k]
-    cadence: dict[str, float] = {}
-    for port, hz in _mapping(doc, path + ("cadence",), raw.get("cadence"), "cadence", problems).items():
-        if isinstance(hz, bool) or not isinstance(hz, (int, float)) or not hz > 0 or hz == float("inf"):
-            problems.append(
-                Problem(
-                    doc.loc(path + ("cadence", port)),
-                    f"cadence of {port!r} must be a positive rate in Hz, got {hz!r}",
-                )
-            )
-        else:
-            cadence[str(port)] = float(hz)
-    policy: dict[str, str] = {}
-    for port, pol in _mapping(doc, path + ("policy",), raw.get("policy"), "policy", problems).items():
-        if pol not in POLICIES:
-            problems.append(
-                Problem(
-                    doc.loc(path + ("policy", port)),
-                    f"policy of {port!r} must be one of {', '.join(POLICIES)}, got {pol!r}",
-                )
-            )
-        else:
-            policy[str(port)] = pol
-    queue: dict[str, int] = {}
-    for port, size in _mapping(doc, path + ("queue",), raw.get("queue"), "queue", problems).items():
-        if isinstance(size, bool) or not isinstance(size, int) or not 1 <= size <= 100_000:
-            problems.append(
-                Problem(
-                    doc.loc(path + ("queue", port)),
-                    f"queue size of {port!r} must be an integer from 1 to 100000, got {size!r}",
-                )
-            )
-        else:
-            queue[str(port)] = size
+    cadence = _per_port(
+        doc,
+        path,
+        raw,
+        "cadence",
+        problems,
+        lambda hz: (
+            not isinstance(hz, bool) and isinstance(hz, (int, float)) and hz > 0 and hz != float("inf")
+        ),
+        "cadence of {port!r} must be a positive rate in Hz, got {value!r}",
+        float,
+    )
+    policy = _per_port(
+        doc,
+        path,
+        raw,
+        "policy",
+        problems,
+        lambda pol: pol in POLICIES,
+        "policy of {port!r} must be one of " + ", ".join(POLICIES) + ", got {value!r}",
+        str,
+    )
+    queue = _per_port(
+        doc,
+        path,
+        raw,
+        "queue",
+        problems,
+        lambda size: not isinstance(size, bool) and isinstance(size, int) and 1 <= size <= 100_000,
+        "queue size of {port!r} must be an integer from 1 to 100000, got {value!r}",
+        int,
+    )
     on_error = raw.get("on_error", "stop")
     if on_error not in ON_ERROR:
         problems.append(
