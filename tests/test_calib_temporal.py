@@ -156,24 +156,6 @@ def _write_recording(path: Path, us_lag: float, seconds: float = 12.0) -> None:
 
 def test_mcap_inputs_and_channel_options(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     _write_recording(tmp_path / "r.mcap", 0.061)
-    assert (
-        main(
-            [
-                "calibrate",
-                "temporal",
-                "--fixed",
-                str(tmp_path / "r.mcap"),
-                "--moving",
-                str(tmp_path / "r.mcap"),
-                "--json",
-            ]
-        )
-        == 0
-    )
-    r = json.loads(capsys.readouterr().out)
-    assert r["us_lag_s"] == pytest.approx(0.061, abs=0.002)
-    assert r["moving_source"] == "/tracker/probe_to_reference"
-    out = tmp_path / "lag.yaml"
     args = [
         "calibrate",
         "temporal",
@@ -182,6 +164,11 @@ def test_mcap_inputs_and_channel_options(tmp_path: Path, capsys: pytest.CaptureF
         "--moving",
         str(tmp_path / "r.mcap"),
     ]
+    assert main([*args, "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["us_lag_s"] == pytest.approx(0.061, abs=0.002)
+    assert r["moving_source"] == "/tracker/probe_to_reference"
+    out = tmp_path / "lag.yaml"
     assert main([*args, "--moving-channel", "/probe/pose/tracked"]) == 2
     err = capsys.readouterr().err
     assert "/probe/pose/tracked" in err and "\n" not in err.strip()
