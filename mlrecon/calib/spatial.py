@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 from mlrecon.calib.nwire import NWireGeometry
 from mlrecon.errors import UserError
@@ -165,76 +164,6 @@ def _points_to_lines(points: np.ndarray, origins: np.ndarray, dirs: np.ndarray) 
     """Perpendicular offset vectors ``(..., 3)`` from points to lines (broadcasting)."""
     r = points - origins
     return r - (r * dirs).sum(-1, keepdims=True) * dirs
-
-
-def wire_distances(
-    t_probe_image: np.ndarray, dots_px: np.ndarray, t_phantom_probe: np.ndarray, geometry: NWireGeometry
-) -> np.ndarray:
-    """3D distance of each segmented dot (mapped to the Phantom frame) to its wire, ``(F, n, 3)`` mm."""
-    f = dots_px.shape[0]
-    pts = homogeneous_px(dots_px.reshape(f, -1, 2)) @ np.asarray(t_probe_image).T  # (F, 3n, 4) in probe
-    ph = np.einsum("fij,fkj->fki", t_phantom_probe, pts)[..., :3]
-    o, d = geometry.wire_lines()
-    return np.linalg.norm(_points_to_lines(ph, o[None], d[None]), axis=-1).reshape(dots_px.shape[:-1])
-
-
-def _params_to_matrix(p: np.ndarray) -> np.ndarray:
-    t = np.eye(4)
-    r = Rotation.from_rotvec(p[:3]).as_matrix()
-    t[:3, 0] = r[:, 0] * p[6]
-    t[:3, 1] = r[:, 1] * p[7]
-    t[:3, 2] = r[:, 2] * (p[6] + p[7]) / 2
-    t[:3, 3] = p[3:6]
-    return t
-
-
-def _matrix_to_params(t: np.ndarray) -> np.ndarray:
-    sx, sy = np.linalg.norm(t[:3, 0]), np.linalg.norm(t[:3, 1])
-    x = t[:3, 0] / sx
-    y = t[:3, 1] - (t[:3, 1] @ x) * x
-    y /= np.linalg.norm(y)
-    r = np.column_stack([x, y, np.cross(x, y)])
-    return np.concatenate([Rotation.from_matrix(r).as_rotvec(), t[:3, 3], [sx, sy]])
-
-
-def refine_wire_distance(
-    t0: np.ndarray,
-    dots_px: np.ndarray,
-    t_phantom_probe: np.ndarray,
-    geometry: NWireGeometry,
-    loss_scale_mm: float = 0.5,
-) -> np.ndarray:
-    """Refine ImageToProbe by minimising every dot's 3D distance to its wire.
-
-    Parameters
-    ----------
-    t0 : np.ndarray
-        ``(4, 4)`` starting ImageToProbe, pixels -> mm.
-    dots_px : np.ndarray
-        ``(F, n, 3, 2)`` dots of the frames to use.
-    t_phantom_probe : np.ndarray
-        ``(F, 4, 4)`` mm.
-    loss_scale_mm : float
-        Scale of the soft-L1 robust loss on the point-to-wire residuals.
-
-    Returns
-    -------
-    np.ndarray
-        ``(4, 4)`` ImageToProbe with orthogonal image axes (rotation, translation, two pixel spacings).
-    """
-    f = dots_px.shape[0]
-    hom = homogeneous_px(dots_px.reshape(f, -1, 2))
-    o, d = geometry.wire_lines()
-
-    def residuals(p: np.ndarray) -> np.ndarray:
-        t = _params_to_matrix(p)
-        m = np.einsum("fij,jk->fik", t_phantom_probe, t)  # phantom <- image per frame
-        ph = np.einsum("fij,fkj->fki", m, hom)[..., :3]
-        return _points_to_lines(ph, o[None], d[None]).ravel()
-
-    p0 = _matrix_to_params(t0)
-    sol = least_squares(residuals, p0, loss="soft_l1", f_scale=loss_scale_mm, x_scale="jac", max_nfev=200)
-    return _params_to_matrix(sol.x)
 
 
 @dataclass

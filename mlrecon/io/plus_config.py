@@ -119,13 +119,6 @@ class PlusConfig:
             frontier = nxt
         raise UserError(f"{self.name}: CoordinateDefinitions has no Transform linking {frm} to {to}")
 
-    def has_transform(self, frm: str, to: str) -> bool:
-        try:
-            self.transform(frm, to)
-        except UserError:
-            return False
-        return True
-
     def require_phantom(self) -> PhantomDefinition:
         if self.phantom is None:
             raise UserError(f"{self.name} has no PhantomDefinition element (the N-wire geometry is needed)")

@@ -55,13 +55,6 @@ class RenderResult:
     normals: np.ndarray
 
 
-def project_points(K: np.ndarray, p_cam: np.ndarray) -> np.ndarray:
-    """Pinhole projection of camera-frame points (N, 3) metres to pixels (N, 2) as (u, v)."""
-    K = np.asarray(K, float)
-    uvw = np.asarray(p_cam, float) @ K.T
-    return uvw[:, :2] / uvw[:, 2:3]
-
-
 def rasterize_triangles(
     tri_cam: np.ndarray,
     K: np.ndarray,
