@@ -11,6 +11,7 @@ the output, for callers to keep them marked missing.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -55,6 +56,42 @@ def _windows(n: int, window: int, valid: np.ndarray) -> tuple[np.ndarray, np.nda
     return idx, (inside & valid[idx]).astype(float)
 
 
+def _window_filter(
+    T: np.ndarray,
+    valid: np.ndarray,
+    window: int,
+    combine: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+) -> np.ndarray:
+    """Centred moving-window pose filter; missing frames stay as they are.
+
+    Parameters
+    ----------
+    T : ndarray
+        (N, 4, 4) poses, m.
+    valid : ndarray
+        (N,) bool.
+    window : int
+        Odd window length, frames.
+    combine : callable
+        ``(Tw (N, K, 4, 4), w (N, K))`` -> ``(R (N, 3, 3), p (N, 3))``: each frame's window of poses and their
+        weights (0 outside the sequence and on missing frames) to the filtered rotation and translation.
+
+    Returns
+    -------
+    ndarray
+        (N, 4, 4).
+    """
+    T = np.asarray(T, float)
+    valid = np.asarray(valid, bool)
+    out = T.copy()
+    if not valid.any():
+        return out
+    idx, w = _windows(len(T), window, valid)
+    R, p = combine(T[idx], w)
+    out[valid] = make_T(R, p)[valid]
+    return out
+
+
 def mean_filter(T: np.ndarray, valid: np.ndarray, window: int = 15) -> np.ndarray:
     """Centred moving mean over ``window`` frames (odd): per-axis translation mean, chordal rotation mean.
 
@@ -72,33 +109,23 @@ def mean_filter(T: np.ndarray, valid: np.ndarray, window: int = 15) -> np.ndarra
     ndarray
         (N, 4, 4).
     """
-    T = np.asarray(T, float)
-    valid = np.asarray(valid, bool)
-    out = T.copy()
-    if not valid.any():
-        return out
-    idx, w = _windows(len(T), window, valid)
-    w = w / np.maximum(w.sum(-1, keepdims=True), 1.0)
-    p = np.einsum("nk,nkj->nj", w, T[idx, :3, 3])
-    R = chordal_mean(T[idx, :3, :3], w)
-    out[valid] = make_T(R, p)[valid]
-    return out
+
+    def mean(Tw: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        w = w / np.maximum(w.sum(-1, keepdims=True), 1.0)
+        return chordal_mean(Tw[..., :3, :3], w), np.einsum("nk,nkj->nj", w, Tw[..., :3, 3])
+
+    return _window_filter(T, valid, window, mean)
 
 
 def median_filter(T: np.ndarray, valid: np.ndarray, window: int = 15) -> np.ndarray:
     """Centred moving median over ``window`` frames (odd): per-axis translation median, chordal L1 median
     of the rotations. Shapes as :func:`mean_filter`."""
-    T = np.asarray(T, float)
-    valid = np.asarray(valid, bool)
-    out = T.copy()
-    if not valid.any():
-        return out
-    idx, w = _windows(len(T), window, valid)
-    pw = np.where(w[..., None] > 0, T[idx, :3, 3], np.nan)
-    p = np.nanmedian(pw, axis=1)
-    R = chordal_median(T[idx, :3, :3], w)
-    out[valid] = make_T(R, p)[valid]
-    return out
+
+    def median(Tw: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = np.nanmedian(np.where(w[..., None] > 0, Tw[..., :3, 3], np.nan), axis=1)
+        return chordal_median(Tw[..., :3, :3], w), p
+
+    return _window_filter(T, valid, window, median)
 
 
 class _CausalPoseFilter(Protocol):
