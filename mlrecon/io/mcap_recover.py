@@ -299,6 +299,21 @@ def _parse_channel(c: _Cursor) -> tuple[int, int, str, str]:
     return cid, sid, topic, enc
 
 
+def _keep_schema_or_channel(
+    op: int, c: _Cursor, schemas: dict[int, _Schema], channels: dict[int, tuple[int, int, str, str]]
+) -> None:
+    """Parse a Schema (``op`` OP_SCHEMA) or Channel record body into ``schemas`` / ``channels`` by id.
+
+    A later record with the same id replaces an earlier one; a malformed body raises :class:`Corrupt`.
+    """
+    if op == OP_SCHEMA:
+        s = _parse_schema(c)
+        schemas[s.id] = s
+    else:
+        ch = _parse_channel(c)
+        channels[ch[0]] = ch
+
+
 class McapSource:
     """An MCAP file opened for streaming reads (indexed through its summary, or recovered by a scan).
 
@@ -430,12 +445,8 @@ class McapSource:
                 body = _Cursor(summary, pos + 9, pos + 9 + length)
                 if body.end > len(summary):
                     raise Corrupt("summary record runs past the footer")
-                if op == OP_SCHEMA:
-                    s = _parse_schema(body)
-                    schemas[s.id] = s
-                elif op == OP_CHANNEL:
-                    ch = _parse_channel(body)
-                    channels[ch[0]] = ch
+                if op in (OP_SCHEMA, OP_CHANNEL):
+                    _keep_schema_or_channel(op, body, schemas, channels)
                 elif op == OP_CHUNK_INDEX:
                     t0, t1, off, clen = body.u64(), body.u64(), body.u64(), body.u64()
                     mio = body.id_map()
@@ -616,12 +627,8 @@ class McapSource:
         f.seek(pos + 9)
         c = _Cursor(f.read(length))
         try:
-            if op == OP_SCHEMA:
-                s = _parse_schema(c)
-                self._schemas[s.id] = s
-            elif op == OP_CHANNEL:
-                ch = _parse_channel(c)
-                self._channels[ch[0]] = ch
+            if op in (OP_SCHEMA, OP_CHANNEL):
+                _keep_schema_or_channel(op, c, self._schemas, self._channels)
             else:
                 name = c.string()
                 self.metadata.append((name, c.string_map()))
@@ -691,12 +698,8 @@ class McapSource:
             for op, body in _iter_records(records):
                 if op == OP_MESSAGE:
                     n += 1
-                elif op == OP_SCHEMA:
-                    s = _parse_schema(body)
-                    self._schemas[s.id] = s
-                elif op == OP_CHANNEL:
-                    ch = _parse_channel(body)
-                    self._channels[ch[0]] = ch
+                elif op in (OP_SCHEMA, OP_CHANNEL):
+                    _keep_schema_or_channel(op, body, self._schemas, self._channels)
         except Corrupt as e:
             self.report.bad_chunks += 1
             self.report.skipped_messages = -1  # unknowable without an index
