@@ -11,7 +11,9 @@
    best ``n_refine`` of those, and their twins turned by 180 degrees about the probe axis (the near
    symmetry of every linear probe), are refined fully (depth and region terms) and scored by rendering the
    mesh (:func:`render_score`: mask IoU, depth agreement and, where the mesh has colours, colour
-   agreement).
+   agreement). The candidates also start turned by quarter turns about the probe axis (``axis_turns``).
+4. The best pose and its 180-degree twin are compared on the pixels where their renderings differ
+   (:func:`~mlrecon.track.twin.twin_costs`): the probe's asymmetric parts decide (``twin_check``).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import render
 from mlrecon.track.divergence import backproject_mask
 from mlrecon.track.icg import ICGConfig, ICGTracker
+from mlrecon.track.twin import twin_costs
 from mlrecon.track.view_model import ViewModel, view_pose
 
 OCCLUDED_COST = 1.0
@@ -202,6 +205,8 @@ def global_search(
     min_pixels: int = 50,
     view_stride: int = 1,
     axis_shifts: tuple[float, ...] = (),
+    axis_turns: int = 4,
+    twin_check: bool = True,
 ) -> SearchResult:
     """Find the object's pose from its segmentation and the depth (see the module docstring).
 
@@ -235,6 +240,11 @@ def global_search(
         Use every ``view_stride``-th view of the view model (coarser, faster search).
     axis_shifts : tuple of float
         Extra translation hypotheses shifted along the probe axis by these fractions of the mesh length.
+    axis_turns : int
+        Starting turns about the probe axis for each fully refined candidate (2: the candidate and its
+        180-degree twin; 4: also the quarter turns).
+    twin_check : bool
+        Decide between the best pose and its 180-degree twin by :func:`~mlrecon.track.twin.twin_costs`.
 
     Returns
     -------
@@ -307,10 +317,24 @@ def global_search(
             best = SearchResult(T, score, iou, ds, len(R))
         return score, T
 
+    turns = [
+        make_T(so3_exp(np.array([0.0, 0.0, 2 * np.pi * k / axis_turns])), np.zeros(3))
+        for k in range(axis_turns)
+    ]
     for _, T_c in refined[:n_refine]:
-        # each candidate and its twin turned by 180 degrees about the probe axis (z of {P}), each refined
-        # and then its refined result's twin too: every linear probe is nearly symmetric under that turn
-        for T_start in (T_c, T_c @ flip):
-            _, T_a = refine_and_score(T_start)
+        # each candidate turned about the probe axis (z of {P}) by multiples of 360 / axis_turns degrees,
+        # each refined and then its refined result's 180-degree twin too: every linear probe is nearly
+        # symmetric under that turn, and with the hand hiding much of it a probe seen turned by a quarter
+        # turn (face width and thickness swapped) often fits the coarse scores better than the truth
+        for T_turn in turns:
+            _, T_a = refine_and_score(T_c @ T_turn)
             refine_and_score(T_a @ flip)
+    if best.T is not None and twin_check:
+        # the whole-image score hardly tells the best pose from its 180-degree twin: let the pixels where
+        # the two differ (the probe's asymmetric parts) decide
+        T_twin = best.T @ flip
+        cost, cost_twin, n = twin_costs(mesh, best.T, T_twin, m, depth, K, color)
+        if n > 0 and cost_twin < cost:
+            score, iou, ds = render_score(mesh, T_twin, m, depth, K, color=color)
+            best = SearchResult(T_twin, score, iou, ds, len(R))
     return best

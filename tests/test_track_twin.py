@@ -1,0 +1,47 @@
+"""The twin test: a pose against its 180-degree twin about the probe axis, on the differing pixels."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mlrecon.geometry.transforms import make_T, so3_exp
+from mlrecon.render.mesh import make_box
+from mlrecon.track.testscene import TestScene
+from mlrecon.track.twin import twin_costs
+
+FLIP = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
+POSES = (
+    (-0.04, [0.2, 0.1, 0.5]),
+    (0.05, [-0.1, 0.25, -1.2]),
+    (0.0, [0.0, 0.3, 2.5]),
+    (0.02, [0.1, -0.2, 0.0]),
+)
+
+
+def test_true_pose_beats_its_twin() -> None:
+    sc = TestScene(width=320, height=240)
+    rng = np.random.default_rng(3)
+    for x, tilt in POSES:
+        f = sc.render(sc.probe_pose_W(x, 0.0, np.array(tilt)), rng)
+        c_true, c_twin, n = twin_costs(sc.probe, f.T_C_P, f.T_C_P @ FLIP, f.mask, f.depth, sc.K, f.color)
+        assert n > 0
+        assert c_true < c_twin
+        # symmetric in its arguments
+        c2_twin, c2_true, n2 = twin_costs(sc.probe, f.T_C_P @ FLIP, f.T_C_P, f.mask, f.depth, sc.K, f.color)
+        assert n2 == n and np.isclose(c2_true, c_true) and np.isclose(c2_twin, c_twin)
+
+
+def test_without_colour_the_geometry_decides() -> None:
+    sc = TestScene(width=640, height=480)
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.2, 0.4])), np.random.default_rng(4))
+    c_true, c_twin, n = twin_costs(sc.probe, f.T_C_P, f.T_C_P @ FLIP, f.mask, f.depth, sc.K)
+    assert n > 0 and c_true < c_twin
+
+
+def test_a_symmetric_object_has_no_differing_pixels() -> None:
+    sc = TestScene(width=320, height=240, hand=False)
+    box = make_box((0.04, 0.02, 0.12), (0.0, 0.0, -0.06))
+    T = sc.T_C_W @ sc.probe_pose_W(0.0, 0.0, np.array([0.1, 0.2, 0.3]))
+    m = np.zeros((240, 320), bool)
+    d = np.zeros((240, 320), np.float32)
+    assert twin_costs(box, T, T @ FLIP, m, d, sc.K) == (0.0, 0.0, 0)
