@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from mlrecon.errors import UserError
+
+if TYPE_CHECKING:
+    from mlrecon.io.mcap_recover import ChannelInfo
 
 
 def recording_channels(path: str | Path) -> dict[str, str]:
@@ -17,17 +21,27 @@ def recording_channels(path: str | Path) -> dict[str, str]:
     UserError
         If the file is missing or is not a readable MCAP file.
     """
-    from mlrecon.io.mcap_io import open_recording
-
     p = Path(path)
     if not p.is_file():
         raise UserError(
             f"{p}: "
             + ("is not a regular file, expected an MCAP recording" if p.exists() else "no such recording")
         )
+    return {ch.topic: ch.schema_name for ch in _channel_infos(p)}
+
+
+def _channel_infos(p: Path) -> list[ChannelInfo]:
+    """The channels of recording ``p`` (from its summary or a recovery scan).
+
+    Raises
+    ------
+    UserError
+        If ``p`` is not a readable MCAP file (one sentence naming it).
+    """
+    from mlrecon.io.mcap_io import open_recording
+
     try:
-        src = open_recording(p)
-        return {ch.topic: ch.schema_name for ch in src.channels.values()}
+        return list(open_recording(p).channels.values())
     except UserError:
         raise
     except (ValueError, EOFError, OSError) as e:
@@ -55,16 +69,8 @@ def recorded_channels(path: str | Path) -> dict[str, RecordedChannel]:
     """
     from mcap.reader import make_reader
 
-    from mlrecon.io.mcap_io import open_recording
-
     p = Path(path)
-    try:
-        src = open_recording(p)
-        infos = list(src.channels.values())
-    except UserError:
-        raise
-    except (ValueError, EOFError, OSError) as e:
-        raise UserError(f"{p}: not a readable MCAP recording ({type(e).__name__}: {e})") from None
+    infos = _channel_infos(p)
     data: dict[str, bytes] = {}
     try:
         with open(p, "rb") as f:
