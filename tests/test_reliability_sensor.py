@@ -5,8 +5,8 @@
 * inf depth (every other row): treated as no data; tracking goes on, accurate.
 * camera intrinsics all zero or all NaN: no pose (marked missing), invalid checks, back on the next good
   frames.
-* all-black colour frames: see the xfail below (wrong poses are published as valid, from the first black
-  frame to the end).
+* all-black colour frames: blank frames (``mlrecon.track.frame_check.blank_color``) give an empty mask and
+  a missing pose without touching the appearance models; tracking goes on, accurate, on the good frames.
 * dropped frames (a 0.5 s pose gap): the compounder skips the B-mode frames across the gap and says how
   many; repeated and non-monotonic timestamps: replay delivers in log-time order, ``inspect`` counts the
   out-of-order messages, refine and compound run through them.
@@ -179,14 +179,6 @@ def test_zero_and_nan_intrinsics(
     assert all(err[i] is not None for i in (*range(0, 9), *range(12, 15), *range(18, N))), err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="all-black colour frames: segment.reference returns a mask of most of the image (62,000 px), "
-    "detect.divergence calls it consistent and track.icg publishes valid poses 10-30 mm off from the first "
-    "black frame to the end of the recording; the masks on the good frames after stay at ~850 px instead "
-    "of ~4,000 and no check fires. Expected: poses marked missing on black frames, tracking back and "
-    "accurate at the next checks on good frames.",
-)
 def test_all_black_colour_frames(
     scene: tuple[Path, list], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:  # type: ignore[type-arg]

@@ -45,3 +45,17 @@ def test_a_symmetric_object_has_no_differing_pixels() -> None:
     m = np.zeros((240, 320), bool)
     d = np.zeros((240, 320), np.float32)
     assert twin_costs(box, T, T @ FLIP, m, d, sc.K) == (0.0, 0.0, 0)
+
+
+def test_blank_colour_frames() -> None:
+    from mlrecon.track.frame_check import blank_color
+
+    sc = TestScene(width=160, height=120)
+    f = sc.render(sc.probe_pose_W(0.0, 0.0), np.random.default_rng(0))
+    assert not blank_color(f.color)
+    assert blank_color(np.zeros((120, 160, 3), np.uint8))
+    noisy = np.clip(np.random.default_rng(1).normal(250, 1.5, (120, 160, 3)), 0, 255).astype(np.uint8)
+    assert blank_color(noisy)  # saturated white with sensor noise
+    noisy[::50, ::50] = 0  # a few dead pixels do not make a picture
+    assert blank_color(noisy)
+    assert blank_color(np.zeros((0, 0, 3), np.uint8))

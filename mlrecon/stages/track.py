@@ -30,6 +30,7 @@ from mlrecon.runtime.stage import (
     StageConfigError,
     register_stage,
 )
+from mlrecon.track.frame_check import blank_color
 from mlrecon.track.icg import ICGConfig, ICGTracker
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
 from mlrecon.track.view_model import cached_view_model
@@ -133,7 +134,11 @@ class TrackerStage(Stage):
             return []
         self.last_frame_t = t
         assert isinstance(c, Image) and isinstance(d, Image)
-        pose = self.track_frame(t, c.data, d.data)
+        if blank_color(c.data):
+            # a blank colour frame (camera fault): no pose, and the tracker keeps its state for the next
+            pose = Pose.missing(c.frame_id or "camera")
+        else:
+            pose = self.track_frame(t, c.data, d.data)
         out = [Out("raw", t, pose)]
         if self.pv["hold_for_checks"]:
             out += self.held.add(t, pose)

@@ -19,6 +19,8 @@ import dataclasses
 import numpy as np
 from scipy import ndimage
 
+from mlrecon.track.frame_check import blank_color
+
 CHROMA_BINS = 32
 BRIGHT_BINS = 8
 
@@ -181,8 +183,11 @@ class ReferenceAppearance:
         Returns
         -------
         ndarray
-            (H, W) bool mask.
+            (H, W) bool mask (empty on a blank frame, see :func:`~mlrecon.track.frame_check.blank_color`).
         """
+        if blank_color(rgb):
+            # a blank frame (camera fault) shows no probe and must not teach the background model
+            return np.zeros(rgb.shape[:2], bool)
         if self.h_bg is None:
             # first frame: a background model from the whole frame, then one from outside a first mask
             self._update_background(rgb, None)
