@@ -41,13 +41,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("name", nargs="?", help="benchmark to run (omit to list them)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--quick", action="store_true", help="smaller inputs, for a smoke run")
-    p.add_argument("--option", "-o", action="append", default=[], metavar="KEY=VALUE",
-                   help="benchmark-specific option (repeatable)")
+    p.add_argument(
+        "--option",
+        "-o",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="benchmark-specific option (repeatable)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     if args.name is None:
-        for name, path in available().items():
+        for name in available():
             doc = (load(name).__doc__ or "").strip().splitlines()
             print(f"{name:12s} {doc[0] if doc else ''}")
         return 0
