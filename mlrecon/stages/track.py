@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from mlrecon.geometry.transforms import rotation_angle
 from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
 from mlrecon.runtime.stage import (
     REQUIRED,
@@ -197,6 +198,13 @@ class ICGTrackStage(TrackerStage):
         "min_valid_fraction": Param(
             float, 0.3, "fraction of model points with depth support to stay valid", min=0.0, max=1.0
         ),
+        "max_rotation_speed_dps": Param(
+            float,
+            360.0,
+            "a frame whose pose turns faster than this (deg/s) from the last is rejected: missing pose, "
+            "the tracker stays at the last pose (0 = no limit)",
+            min=0.0,
+        ),
     }
 
     def setup(self) -> None:
@@ -215,6 +223,8 @@ class ICGTrackStage(TrackerStage):
             min_valid_fraction=float(self.pv["min_valid_fraction"]),
         )
         self.tracker: ICGTracker | None = None
+        self.last_tracked_t: int | None = None
+        self.rejected_steps = 0
 
     def _ensure(self) -> ICGTracker:
         assert self.K is not None
@@ -228,13 +238,28 @@ class ICGTrackStage(TrackerStage):
         tr = self._ensure()
         if not tr.tracking:
             return Pose.missing()
+        T_prev = None if tr.T is None else tr.T.copy()
         res = tr.track(color, depth)
-        return Pose(res.T) if res.valid else Pose.missing()
+        if not res.valid:
+            return Pose.missing()
+        max_speed = float(self.pv["max_rotation_speed_dps"])
+        if max_speed > 0 and T_prev is not None and self.last_tracked_t is not None:
+            # a hand-held probe does not turn by tens of degrees between two frames: such a step is the
+            # tracker jumping (typically about the probe's weakly constrained long axis), not the probe
+            dt = max((t - self.last_tracked_t) * 1e-9, 1e-3)
+            step = float(rotation_angle(T_prev[:3, :3].T @ res.T[:3, :3]))
+            if step > np.radians(max_speed) * dt:
+                tr.T = T_prev
+                self.rejected_steps += 1
+                return Pose.missing()
+        self.last_tracked_t = t
+        return Pose(res.T)
 
     def reset_to(self, T: np.ndarray, color: np.ndarray | None, depth: np.ndarray | None) -> None:
         if self.K is None:
             return
         self._ensure().reset(T, color)
+        self.last_tracked_t = None
 
     def stop_tracking(self) -> None:
         if self.tracker is not None:
