@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from mlrecon.cli import main as cli_main
+from mlrecon.cli.bench import BENCH_DIR, load_path
 from mlrecon.eval.poses import PoseSeries, pose_metrics
 from mlrecon.io.mcap_io import read
 
@@ -34,34 +35,12 @@ GOALS = {
     "back-and-forth": {"APE_mm": 0.88, "ARE_deg": 0.48},
     "spiral": {"APE_mm": 1.44},
 }
-CHAIN = """\
-seed: 0
-record: [/probe/pose/tracked, /probe/pose/refined, /probe/divergence, /truth/probe_pose]
-stages:
-  - name: segment
-    uses: segment.reference
-    inputs: {color: /camera/color, depth: /camera/depth, calibration: /camera/calibration}
-    outputs: {mask: /probe/mask}
-  - name: track
-    uses: track.icg
-    inputs: {color: /camera/color, depth: /camera/depth, calibration: /camera/calibration,
-             reinit: /probe/pose/reinit, divergence: /probe/divergence}
-    outputs: {tracked: /probe/pose/tracked, raw: /probe/pose/raw}
-  - name: detect
-    uses: detect.divergence
-    inputs: {mask: /probe/mask, depth: /camera/depth, calibration: /camera/calibration,
-             pose: /probe/pose/raw}
-    outputs: {divergence: /probe/divergence}
-  - name: reinit
-    uses: reinit.global
-    inputs: {divergence: /probe/divergence, mask: /probe/mask, color: /camera/color,
-             depth: /camera/depth, calibration: /camera/calibration}
-    outputs: {pose: /probe/pose/reinit}
-  - name: refine
-    uses: refine.pose_refiner
-    inputs: {pose: /probe/pose/tracked}
-    outputs: {pose: /probe/pose/refined}
-"""
+_pipeline = load_path(BENCH_DIR / "_pipeline.py")
+# the tracking part of the default pipeline.yaml with its refiner, no compounding
+CHAIN = _pipeline.pipeline_subset(
+    (*_pipeline.TRACKING_STAGES, "refine"),
+    record=["/probe/pose/tracked", "/probe/pose/refined", "/probe/divergence", "/truth/probe_pose"],
+)
 
 
 def _cli(args: list[str]) -> None:

@@ -32,28 +32,12 @@ from typing import Any
 
 import numpy as np
 
+from mlrecon.cli.bench import BENCH_DIR, load_path
+
 REPO = Path(__file__).resolve().parents[1]
-CHAIN_YAML = """\
-stages:
-  - name: segment
-    uses: segment.reference
-    inputs: {color: /camera/color, depth: /camera/depth, calibration: /camera/calibration}
-    outputs: {mask: /probe/mask}
-  - name: track
-    uses: track.icg
-    inputs: {color: /camera/color, depth: /camera/depth, calibration: /camera/calibration,
-             reinit: /probe/pose/reinit, divergence: /probe/divergence}
-    outputs: {tracked: /probe/pose/tracked, raw: /probe/pose/raw}
-  - name: detect
-    uses: detect.divergence
-    inputs: {mask: /probe/mask, depth: /camera/depth, calibration: /camera/calibration, pose: /probe/pose/raw}
-    outputs: {divergence: /probe/divergence}
-  - name: reinit
-    uses: reinit.global
-    inputs: {divergence: /probe/divergence, mask: /probe/mask, color: /camera/color, depth: /camera/depth,
-             calibration: /camera/calibration}
-    outputs: {pose: /probe/pose/reinit}
-"""
+_pipeline = load_path(BENCH_DIR / "_pipeline.py")
+# the tracking part of the default pipeline.yaml
+CHAIN_YAML = _pipeline.pipeline_subset(_pipeline.TRACKING_STAGES)
 METRICS = ("APE_mm", "ARE_deg", "MD_mm", "MRE_deg", "FDR_pct", "ADR_pct", "TD_mm")
 
 

@@ -26,15 +26,21 @@ def available() -> dict[str, Path]:
     return {p.stem: p for p in sorted(BENCH_DIR.glob("*.py")) if not p.stem.startswith("_")}
 
 
-def load(name: str) -> ModuleType:
-    benches = available()
-    if name not in benches:
-        raise UserError(f"no benchmark named {name!r}; available: {', '.join(benches) or 'none'}")
-    spec = importlib.util.spec_from_file_location(f"mlrecon_bench_{name}", benches[name])
+def load_path(path: Path) -> ModuleType:
+    """Import a module of ``bench/`` by its path (the folder is not a package); benches share helpers
+    (``bench/_*.py``, not listed as benchmarks) through it."""
+    spec = importlib.util.spec_from_file_location(f"mlrecon_bench_{path.stem}", path)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def load(name: str) -> ModuleType:
+    benches = available()
+    if name not in benches:
+        raise UserError(f"no benchmark named {name!r}; available: {', '.join(benches) or 'none'}")
+    return load_path(benches[name])
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
