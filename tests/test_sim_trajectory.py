@@ -8,6 +8,7 @@ import pytest
 from mlrecon.errors import UserError
 from mlrecon.sim.surface import DomeSurface, FlatSurface
 from mlrecon.sim.trajectory import (
+    MAX_TWIST_DPS,
     MODES,
     Trajectory,
     make_fault_schedule,
@@ -45,6 +46,10 @@ def test_contact_rotation_and_speed(mode: str, surface: FlatSurface | DomeSurfac
     ps = np.stack([np.convolve(p[:, j], np.ones(k) / k, "valid") for j in range(3)], 1)
     v = np.linalg.norm(np.diff(ps, axis=0), axis=1) * 30.0
     assert np.percentile(v, 95) < 0.06 and np.median(v) > 0.005
+    # A hand turns the probe about its long axis at clinical rates, even at a spiral's tight centre.
+    dR = np.swapaxes(R[:-1], 1, 2) @ R[1:]
+    twist = np.degrees(np.abs(np.arctan2(dR[:, 1, 0], dR[:, 0, 0]))) * 30.0
+    assert np.percentile(twist, 99) < MAX_TWIST_DPS + 20.0
 
 
 def test_tremor_band() -> None:

@@ -35,6 +35,9 @@ MODES: tuple[str, ...] = ("linear", "back-and-forth", "spiral", "free")
 FAULTS: tuple[str, ...] = ("occlusion", "out-of-view", "rapid")
 SPEED = {"linear": 0.020, "back-and-forth": 0.025, "spiral": 0.020, "free": 0.020}
 DENSE_HZ = 500.0
+# Fastest turn of the probe about its long axis that following the path asks of the hand, deg/s. Tracing a
+# spiral's tight centre turns the tangent by several hundred deg/s; a sonographer lags behind it instead.
+MAX_TWIST_DPS = 60.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -269,6 +272,7 @@ class Trajectory:
             if len(heading) > 2 * win:
                 ker = np.ones(win) / win
                 heading = np.convolve(np.pad(heading, win, mode="edge"), ker, "same")[win:-win]
+            heading = _rate_limited(heading, np.deg2rad(MAX_TWIST_DPS) / DENSE_HZ)
         return xy, heading
 
     def _add_fault_motion(self, ev: FaultEvent, rng: np.random.Generator) -> None:
@@ -333,6 +337,16 @@ class Trajectory:
         n = max(int(np.floor(self.seconds * rate_hz + 1e-9)), 1)
         t = np.arange(n) / float(rate_hz)
         return t, self.poses(t)
+
+
+def _rate_limited(a: np.ndarray, step: float) -> np.ndarray:
+    """Follow ``a`` (N,) with at most ``step`` change per sample (a hand that cannot turn faster)."""
+    out = np.empty_like(a)
+    cur = float(a[0])
+    for i, target in enumerate(a.tolist()):
+        cur += min(max(target - cur, -step), step)
+        out[i] = cur
+    return out
 
 
 def make_trajectory(
