@@ -260,3 +260,19 @@ def test_truncated_input_replays_what_is_readable(tmp_path: Path, capsys: pytest
 
     ys = sum(1 for topic, _t, _p in read(out) if topic == "/y")
     assert 0 < ys < 250
+
+
+def test_output_keeps_the_inputs_metadata(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from mlrecon.io.mcap_io import Recorder, read, read_metadata
+
+    src = make_recording(tmp_path / "plain.mcap", n=5)
+    rec = tmp_path / "in.mcap"
+    with Recorder(rec) as w:
+        for topic, t, p in read(src):
+            w.write(topic, t, p)
+        w.add_metadata("scene", {"mode": "linear", "seed": "7"})
+    out = tmp_path / "out.mcap"
+    assert main(["run", str(write(tmp_path, PIPE)), "--input", str(rec), "--output", str(out)]) == 0
+    meta = read_metadata(out)
+    assert meta["scene"] == {"mode": "linear", "seed": "7"}
+    assert meta["mlrecon.run"]["input"] == str(rec)

@@ -12,6 +12,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from mlrecon.cli import main
+from mlrecon.errors import UserError
 from mlrecon.io import mcap_io
 from mlrecon.runtime import messages as m
 from mlrecon.runtime.rerun_sink import RerunSink, entity_path, us_plane_quad, volume_points
@@ -199,3 +200,47 @@ def test_us_quad_is_moved_back_by_the_lag_to_where_the_frame_was_acquired(tmp_pa
     hist = [(0, pose(0.3).T), (100, pose(0.4).T), (200, None)]
     assert pose_at(hist, 50)[2, 3] == pytest.approx(0.35)  # type: ignore[index]
     assert pose_at(hist, 150) is None and pose_at(hist, -1) is None and pose_at(hist, 100)[2, 3] == 0.4  # type: ignore[index]
+
+
+def test_probe_mesh_is_drawn_at_each_pose_and_hidden_while_missing(tmp_path: Path) -> None:
+    from mlrecon.render.mesh import make_linear_probe
+
+    mesh = make_linear_probe()
+    rrd = tmp_path / "mesh.rrd"
+    with RerunSink(rrd_path=rrd, probe_mesh=mesh) as sink:
+        for topic, t, p in stream():
+            sink.log(topic, t, p)
+    cols = read_rrd(rrd)
+    tracked = cols["/probe/pose/tracked/probe"]
+    # tracked is valid, valid, missing, valid: drawn at the first pose, and again after the gap only
+    assert len(tracked["Mesh3D:vertex_positions"]) == 2
+    verts = np.array(tracked["Mesh3D:vertex_positions"][0])
+    assert verts.shape == (3 * len(mesh.faces), 3)
+    np.testing.assert_allclose(verts, mesh.vertices[mesh.faces].reshape(-1, 3), atol=1e-6)
+    colors = np.array(tracked["Mesh3D:vertex_colors"][0], dtype=np.uint64)
+    assert len(np.unique(colors)) > 1  # the parts keep their colours (shell, lens, cable, ridge)
+    assert len(cols["/probe/pose/refined/probe"]["Mesh3D:vertex_positions"]) == 1
+
+
+def test_view_draws_the_probe_mesh_the_simulated_recording_names(tmp_path: Path) -> None:
+    from mlrecon.cli.view import GENERATED_MESH, recording_probe_mesh
+
+    rec_path = tmp_path / "scene.mcap"
+    with mcap_io.Recorder(rec_path) as rec:
+        for topic, t, p in stream():
+            rec.write(topic, t, p)
+        rec.add_metadata("scene", {"probe_mesh": GENERATED_MESH})
+    mesh, note = recording_probe_mesh(rec_path)
+    assert mesh is not None and note == ""
+    rrd = tmp_path / "scene.rrd"
+    assert main(["view", str(rec_path), "--rrd", str(rrd)]) == 0
+    assert "Mesh3D:vertex_positions" in read_rrd(rrd)["/probe/pose/refined/probe"]
+    # a recording naming a mesh file that is gone: axes only, and a warning that says so
+    gone = tmp_path / "gone.mcap"
+    with mcap_io.Recorder(gone) as rec:
+        rec.write("/probe/pose/tracked", 0, pose(0.3))
+        rec.add_metadata("scene", {"probe_mesh": str(tmp_path / "nowhere.stl")})
+    mesh, note = recording_probe_mesh(gone)
+    assert mesh is None and "nowhere.stl" in note
+    with pytest.raises(UserError, match="--probe-mesh"):
+        recording_probe_mesh(gone, tmp_path / "missing.stl")

@@ -40,6 +40,35 @@ def default_output(pipeline: Path, input_path: Path | None) -> Path:
     return Path("out") / f"{pipeline.stem}.mcap"
 
 
+def _input_metadata(input_path: Path | None) -> dict[str, dict[str, str]]:
+    """Metadata records of the input recording ({} without one, or where its summary is unreadable)."""
+    if input_path is None:
+        return {}
+    from mlrecon.io.mcap_io import read_metadata
+
+    try:
+        return read_metadata(input_path)
+    except Exception:  # a damaged input is replayed with recovery; its metadata is only a courtesy
+        return {}
+
+
+def _settings_probe_mesh(graph: Any) -> Any:
+    """The probe mesh the graph's ``probe.mesh`` setting names (the generated default without one), for the
+    Rerun view; None where it cannot be read (the tracking stages report that themselves)."""
+    from mlrecon.track.probe_model import probe_mesh_in_P
+
+    probe = graph.settings.get("probe") if isinstance(graph.settings, dict) else None
+    path = probe.get("mesh") if isinstance(probe, dict) else None
+    frame = probe.get("mesh_frame", "auto") if isinstance(probe, dict) else "auto"
+    try:
+        if path is None:
+            return probe_mesh_in_P(None)
+        p = Path(str(path)).expanduser()
+        return probe_mesh_in_P(p if p.is_absolute() else graph.base_dir / p, str(frame))
+    except Exception:
+        return None
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "pipeline", nargs="?", type=Path, default=None, help="graph file (default ./pipeline.yaml)"
@@ -230,10 +259,19 @@ def _run(args: argparse.Namespace) -> int:
                     "sets": json.dumps(args.sets),
                 },
             )
+            # the input's own description (the simulator's "scene": seed, mode, probe mesh) travels with the
+            # output, as a bag keeps its provenance, so that `mlrecon view OUT` and reports can use it
+            for name, record in _input_metadata(input_path).items():
+                if name != "mlrecon.run":
+                    recorder.add_metadata(name, record)
         if args.rerun or args.rrd is not None:
             from mlrecon.runtime.rerun_sink import RerunSink
 
-            sink = RerunSink(spawn=bool(args.rerun), rrd_path=str(args.rrd) if args.rrd else None)
+            sink = RerunSink(
+                spawn=bool(args.rerun),
+                rrd_path=str(args.rrd) if args.rrd else None,
+                probe_mesh=_settings_probe_mesh(graph),
+            )
 
         def warn(message: str) -> None:
             print(f"mlrecon: warning: {message}", file=sys.stderr)

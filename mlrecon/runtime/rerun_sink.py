@@ -17,7 +17,8 @@ Image ``mono8`` (B-mode)               ``Image``; the ultrasound channel is also
                                        log time - lag_s)
 CameraInfo                             ``Pinhole`` on the channel's parent entity (``/camera/calibration``
                                        -> ``camera``), so ``camera/color`` and ``camera/depth`` project
-Pose (T_C_P)                           ``Transform3D`` (parent = camera = world root) + ``TransformAxes3D``;
+Pose (T_C_P)                           ``Transform3D`` (parent = camera = world root) + ``TransformAxes3D``,
+                                       and the probe mesh (if given) as ``Mesh3D`` at ``<pose>/probe``;
                                        an invalid pose logs ``Clear(recursive=True)`` (hidden)
 Transform                              ``Transform3D``
 Calibration                            ``Scalars`` of ``lag_s`` and ``error_m`` under the channel entity,
@@ -47,6 +48,7 @@ import rerun as rr
 
 from mlrecon.errors import UserError
 from mlrecon.geometry.transforms import interpolate_pose, invert, transform_points
+from mlrecon.render.mesh import Mesh
 from mlrecon.runtime import messages
 from mlrecon.runtime.blueprint import default_blueprint
 
@@ -139,6 +141,17 @@ def us_plane_quad(image_to_probe: np.ndarray, width: int, height: int) -> tuple[
     return pts.astype(np.float32), tex
 
 
+def probe_mesh3d(mesh: Mesh) -> rr.Mesh3D:
+    """A Rerun ``Mesh3D`` of a probe mesh (vertices in {P}, metres); face colours become vertex colours of
+    unshared vertices so that every part keeps its own colour."""
+    tri = mesh.vertices[mesh.faces].reshape(-1, 3).astype(np.float32)
+    idx = np.arange(len(tri), dtype=np.uint32).reshape(-1, 3)
+    colors = None
+    if mesh.face_colors is not None:
+        colors = np.repeat(mesh.face_colors, 3, axis=0)
+    return rr.Mesh3D(vertex_positions=tri, triangle_indices=idx, vertex_colors=colors)
+
+
 def volume_points(vol: messages.Volume, max_points: int = 200_000) -> tuple[np.ndarray, np.ndarray]:
     """Voxel centres and grey levels of a volume's non-zero voxels, strided down to at most ``max_points``.
 
@@ -187,6 +200,9 @@ class RerunSink:
         Channel of the B-mode frames, drawn in 3D at the probe.
     blueprint : bool
         Send :func:`mlrecon.runtime.blueprint.default_blueprint`.
+    probe_mesh : Mesh, optional
+        The probe's mesh in {P}, metres: drawn under every pose entity (``<pose>/probe``) while that pose is
+        valid, so the 3D view shows the probe itself, not only its axes.
 
     Notes
     -----
@@ -204,7 +220,10 @@ class RerunSink:
         recording_id: str | None = None,
         us_topic: str = "/us/image",
         blueprint: bool = True,
+        probe_mesh: Mesh | None = None,
     ) -> None:
+        self._probe_mesh = probe_mesh
+        self._mesh_shown: dict[str, bool] = {}
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
         # Rerun's automatic "log_time" timeline is the wall clock of the log call; ours is the message time.
         self.rec.set_log_time_enabled(False)
@@ -347,11 +366,16 @@ class RerunSink:
         hist.append((self._now, np.asarray(p.T, float) if p.valid else None))
         if not p.valid:
             self._pose_valid[ent] = False
+            self._mesh_shown[ent] = False  # the recursive clear hides the mesh too
             self.rec.log(ent, rr.Clear(recursive=True))
             return
         self._pose_valid[ent] = True
         T = np.asarray(p.T, float)
         self.rec.log(ent, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]), rr.TransformAxes3D(0.03))
+        if self._probe_mesh is not None and not self._mesh_shown.get(ent):
+            # logged again after each gap only: the child entity follows the pose's transform
+            self.rec.log(f"{ent}/probe", probe_mesh3d(self._probe_mesh))
+            self._mesh_shown[ent] = True
 
     def _transform(self, topic: str, ent: str, p: messages.Transform) -> None:
         T = np.asarray(p.T, float)
