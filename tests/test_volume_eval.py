@@ -73,3 +73,49 @@ def test_reference_mode_compares_two_reconstructions() -> None:
     shifted, _ = _phantom(shift_vox=3.0)
     m = {s.name: s for s in evaluate(shifted, labels, reference=vol.data, sigma_vox=1.0)}
     assert m["lesion"].dice < 0.9 and m["lesion"].hausdorff_mm >= 1.4
+
+
+def _deep_lesion(n: int = 48):
+    """A hypoechoic lesion whose bottom lies 1 voxel above the end of the covered region (the bottom of the
+    frames): below it the volume is 0, as a compounded volume is outside the swept region."""
+    z, y, x = np.mgrid[0:n, 0:n, 0:n].astype(float)
+    labels = np.ones((n, n, n), np.uint8)
+    inside = (x - 24) ** 2 + (y - 24) ** 2 + (z - 30) ** 2 <= 7**2
+    labels[inside] = 2
+    rng = np.random.default_rng(1)
+    vals = np.where(inside, 55.0, 110.0) + rng.normal(0, 10, inside.shape)
+    covered = z <= 38  # the lesion ends at z = 37
+    vals = np.where(covered, np.clip(vals, 1, 255), 0).astype(np.uint8)
+    labels[~covered] = 0
+    return Volume(vals, np.full(3, 0.0005), np.zeros(3)), labels
+
+
+def test_masked_smooth_keeps_level_at_the_edge_of_coverage() -> None:
+    from mlrecon.eval.volume import masked_smooth
+
+    v = np.zeros((20, 20, 20))
+    v[:12] = 100.0
+    s = masked_smooth(v, v > 0, 2.0)
+    np.testing.assert_allclose(s[:12], 100.0)
+    assert np.all(s[12:] == 0)
+    # a plain Gaussian darkens the last covered slices by up to half
+    from scipy import ndimage
+
+    assert ndimage.gaussian_filter(v, 2.0)[11].mean() < 70
+
+
+def test_segmentation_does_not_leak_into_the_uncovered_band() -> None:
+    from scipy import ndimage
+
+    from mlrecon.eval.volume import segment_component
+
+    vol, labels = _deep_lesion()
+    (m,) = evaluate(vol, labels, sigma_vox=2.0)
+    assert m.name == "lesion" and m.dice > 0.9 and m.asd_mm < 0.35
+    assert m.voxels_est < 1.2 * m.voxels_true
+    # the same rule on a plain Gaussian leaks along the edge of the covered region (the old defect)
+    data = vol.data > 0
+    plain = ndimage.gaussian_filter(vol.data.astype(float), 2.0)
+    t = labels == 2
+    leak = segment_component(plain, t, labels == 1, data, tissue_level=float(np.median(plain[labels == 1])))
+    assert leak.sum() > 1.6 * t.sum()  # measured: about twice the lesion

@@ -8,15 +8,22 @@ Protocol (documented in docs/compounding.md):
    (non-zero coverage or a non-zero value, which hole filling gives the gaps between frames; cracks of
    ``2 * close_vox`` voxels closed) take part.
 2. Each connected component (26-connectivity) of a truth structure class (lesion, vessel) is segmented in
-   its neighbourhood of the smoothed compounded volume (Gaussian, ``sigma_vox``): the polarity (darker or
-   brighter than the tissue around it; lesions may be either) and the threshold (halfway between the
-   median intensity inside the structure and in the tissue ring around it) come from the voxels there.
-   Only lesions the reconstruction covers for at least ``min_covered`` (90 %) of their voxels count;
-   vessels run through the whole phantom, so their covered part is evaluated.
+   its neighbourhood of the smoothed compounded volume. The smoothing (Gaussian, ``sigma_vox``) is a
+   normalised convolution over the voxels with data, so the uncovered zeros beyond the edge of the
+   reconstruction (the bottom of the frames, the sides and ends of a sweep) do not darken the voxels near
+   it, which made a plain Gaussian's threshold leak into that band. The polarity (darker or brighter than
+   the tissue; lesions may be either) and the threshold (halfway between the median intensity inside the
+   structure and the median of all covered tissue) come from the smoothed values. Only lesions the
+   reconstruction covers for at least ``min_covered`` (90 %) of their voxels count; vessels run through
+   the whole phantom, so their covered part is evaluated.
 3. The truth component is matched with the thresholded connected component overlapping it most.
 4. Per matched structure: Dice, Hausdorff distance (max and 95th percentile of the symmetric surface
    distances), average symmetric surface distance, and the size error along the truth component's principal
    axes (extent of each mask projected on the axes, estimate minus truth). Distances in mm.
+5. Without segmentation (:func:`evaluate_label_volumes`): the truth label slices compounded with the
+   estimated poses and with the true poses (:mod:`mlrecon.compound.labels`) are compared structure by
+   structure, each structure the connected component of the class overlapping the truth component most
+   within ``margin_vox`` of it; this isolates the pose error from the segmentation.
 """
 
 from __future__ import annotations
@@ -215,6 +222,41 @@ def resample_volume(src: Volume, target: Volume, T_target_src: np.ndarray | None
     return out
 
 
+def masked_smooth(
+    values: np.ndarray, covered: np.ndarray, sigma_vox: float, where: np.ndarray | None = None
+) -> np.ndarray:
+    """Gaussian smoothing of ``values`` over the ``covered`` voxels only (normalised convolution).
+
+    ``G * (v c) / G * c`` with ``c`` the covered mask: near the edge of the reconstruction (the bottom of
+    the frames, the ends and sides of a sweep) the uncovered zeros do not darken the result, which a plain
+    Gaussian would do by up to half the tissue level there.
+
+    Parameters
+    ----------
+    values : ndarray
+        (Z, Y, X) volume.
+    covered : ndarray
+        (Z, Y, X) bool, voxels that carry data (hit or hole-filled).
+    sigma_vox : float
+        Gaussian standard deviation, voxels.
+    where : ndarray, optional
+        (Z, Y, X) bool, voxels to return a value for (default ``covered``); a voxel there without covered
+        voxels within a few sigma gets 0.
+
+    Returns
+    -------
+    ndarray
+        (Z, Y, X) float64, 0 outside ``where``.
+    """
+    where = covered if where is None else where
+    c = covered.astype(np.float64)
+    num = ndimage.gaussian_filter(np.where(covered, values, 0).astype(np.float64), sigma_vox)
+    den = ndimage.gaussian_filter(c, sigma_vox)
+    out = np.zeros(values.shape, np.float64)
+    np.divide(num, den, out=out, where=where & (den > 1e-6))
+    return out
+
+
 class _Prepared:
     """A volume's covered region, smoothed values and tissue level (module docstring, steps 1-2)."""
 
@@ -226,11 +268,12 @@ class _Prepared:
         sigma_vox: float,
         close_vox: int,
     ) -> None:
-        covered = values > 0
+        data = values > 0
         if coverage is not None:
-            covered |= coverage > 0
-        self.covered = ndimage.binary_closing(covered, structure=_CONN, iterations=close_vox) | covered
-        self.smooth = ndimage.gaussian_filter(values.astype(np.float64), sigma_vox)
+            data |= coverage > 0
+        self.covered = ndimage.binary_closing(data, structure=_CONN, iterations=close_vox) | data
+        # Smoothed over the voxels with data only, so the edge of the reconstruction does not darken it.
+        self.smooth = masked_smooth(values, data, sigma_vox, where=self.covered)
         self.tissue = (truth == TISSUE) & self.covered
         # The tissue level is the median over all covered tissue: a local ring would include the acoustic
         # shadow behind a lesion and let the segmentation leak into it.
@@ -288,6 +331,73 @@ def evaluate(
             if not target.any():
                 continue
             out.append(compare_masks(name, comp, p, target, spacing_mm))
+    return out
+
+
+def _best_component(mask: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The connected component of ``mask`` overlapping ``target`` most (empty if none overlaps)."""
+    lab, _ = ndimage.label(mask, structure=_CONN)
+    hit = lab[target & mask]
+    if hit.size == 0:
+        return np.zeros_like(mask)
+    return lab == np.bincount(hit).argmax()
+
+
+def evaluate_label_volumes(
+    masks: dict[int, np.ndarray],
+    covered: np.ndarray,
+    truth_labels: np.ndarray,
+    spacing_m: np.ndarray,
+    *,
+    reference: dict[int, np.ndarray] | None = None,
+    reference_covered: np.ndarray | None = None,
+    min_voxels: int = 20,
+    min_covered: float = 0.9,
+    margin_vox: int = 6,
+) -> list[StructureMetrics]:
+    """Per-structure metrics of compounded label volumes (no segmentation; module docstring, step 5).
+
+    Parameters
+    ----------
+    masks : dict
+        Class label -> (Z, Y, X) bool mask compounded from the truth label slices
+        (:func:`mlrecon.compound.labels.compound_labels`), e.g. with the estimated poses.
+    covered : ndarray
+        (Z, Y, X) bool, voxels those masks cover.
+    truth_labels : ndarray
+        (Z, Y, X) truth label volume on the same grid (:func:`resample_labels`); its connected
+        components name the structures and select them (lesions covered for ``min_covered``).
+    spacing_m : ndarray
+        (3,) voxel size along x, y, z, metres.
+    reference : dict, optional
+        Masks of the same classes compounded with the true poses: each structure is compared with the
+        reference's instead of with the truth component (the pose error alone).
+    reference_covered : ndarray, optional
+        (Z, Y, X) bool coverage of ``reference``.
+
+    Returns
+    -------
+    list of StructureMetrics
+    """
+    spacing_mm = np.asarray(spacing_m, float) * 1e3
+    both = covered if reference_covered is None else covered & reference_covered
+    out: list[StructureMetrics] = []
+    for cls, name in STRUCTURES.items():
+        if cls not in masks or (reference is not None and cls not in reference):
+            continue
+        tl, nt = ndimage.label(truth_labels == cls, structure=_CONN)
+        for comp in range(1, nt + 1):
+            whole = tl == comp
+            t = whole & both
+            need = min_covered if cls != 3 else 0.0
+            if t.sum() < min_voxels or t.sum() < need * whole.sum():
+                continue
+            near = ndimage.binary_dilation(t, structure=_CONN, iterations=margin_vox) & both
+            est = _best_component(masks[cls] & near, t)
+            target = t if reference is None else _best_component(reference[cls] & near, t)
+            if not target.any():
+                continue
+            out.append(compare_masks(name, comp, est, target, spacing_mm))
     return out
 
 
