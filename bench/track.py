@@ -9,15 +9,25 @@ Options (``-o KEY=VALUE``):
   how much the frame-to-frame tracker saves; and the 30 Hz frame budget.
 * ``mode=accuracy``: the whole chain (segment -> track -> detect -> reinit, through ``mlrecon run``) on
   ``seeds`` (default 5) simulated scans per scan mode (linear, back-and-forth, spiral; phantom A), metrics
-  of /probe/pose/tracked against /truth/probe_pose as mean and std; false alarms (diverged checks after
-  the first pose) per minute on these clean scans.
+  of /probe/pose/tracked against /truth/probe_pose as mean and std, and the detector's verdicts on these
+  clean scans (:func:`classify_checks`). A **false alarm** is a check that declares divergence while the
+  tracked pose it tested (``/probe/pose/raw`` at the check's time, the pose the detector compared) was in
+  fact right: valid and within ``alarm_mm`` (5 mm) and ``alarm_deg`` (5 deg) of the truth. A **true alarm**
+  is a diverged check while that pose was valid but wrong; a diverged check while the tracker had no pose
+  ("tracker has no pose": the request for a first pose or a re-initialisation) is neither, and is counted
+  as ``no_pose_checks``; a **missed** check is a consistent verdict on a wrong pose. Reported per scan and
+  in total: ``false_alarms_per_5min`` (the goal: at most 1), ``true_alarms``, ``missed``, and the time
+  without a pose (``no_pose_s``: stream seconds of missing /probe/pose/tracked after its first valid
+  pose, and ``first_pose_s``). ``alarms_all_per_min`` is the older count: every diverged check after the
+  first consistent one.
 * ``mode=recovery``: the chain on fault scans (``faults`` = occlusion,out-of-view,rapid, ``trials``
   default 10, cycling through them): whether the detector fired and whether tracking was back (valid,
   within 5 mm and 5 deg of the truth) within 1 s of the probe being visible again.
 
 Other options: ``seconds``, ``seeds``, ``trials``, ``first_seed`` (default 100: seeds unlike the tests'),
-``resolution`` (default 640x480), ``keep=DIR`` (keep the recordings there), ``recordings=DIR`` (accuracy:
-use ``DIR/<mode>_<seed>.mcap`` where it exists instead of simulating again).
+``resolution`` (default 640x480), ``alarm_mm`` / ``alarm_deg`` (5, 5: a right pose), ``keep=DIR`` (keep the
+recordings there), ``recordings=DIR`` (accuracy: use ``DIR/<mode>_<seed>.mcap`` where it exists instead of
+simulating again).
 """
 
 from __future__ import annotations
@@ -187,6 +197,80 @@ def _speed(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
     }
 
 
+def classify_checks(
+    checks: list[tuple[int, Any]],
+    raw: Any,
+    truth: Any,
+    alarm_m: float = 0.005,
+    alarm_deg: float = 5.0,
+) -> dict[str, int]:
+    """Sort the detector's checks by whether the pose it tested was right (see the module docstring).
+
+    Parameters
+    ----------
+    checks : list of (int, DivergenceCheck)
+        Log time (ns) and check, in time order.
+    raw : PoseSeries
+        The tracker's unheld poses (``/probe/pose/raw``), the poses the detector compared.
+    truth : PoseSeries
+        ``/truth/probe_pose``.
+    alarm_m, alarm_deg : float
+        A pose within both of the truth is right (metres, degrees).
+
+    Returns
+    -------
+    dict
+        ``false_alarms`` (diverged, pose right), ``true_alarms`` (diverged, pose valid and wrong),
+        ``no_pose_checks`` (diverged, tracker without a pose), ``missed`` (consistent, pose wrong),
+        ``correct_rejections`` (consistent, pose right), ``not_visible`` (invalid checks), all counted
+        after the first valid raw pose.
+    """
+    from mlrecon.eval.poses import interpolate_truth
+    from mlrecon.geometry.transforms import rotation_angle
+
+    out = dict.fromkeys(
+        ("false_alarms", "true_alarms", "no_pose_checks", "missed", "correct_rejections", "not_visible"), 0
+    )
+    if len(raw) == 0 or not np.any(raw.valid):
+        return out
+    t_first = int(raw.t_ns[np.argmax(raw.valid)])
+    index = {int(t): i for i, t in enumerate(raw.t_ns)}
+    Tt, ok = interpolate_truth(truth, raw.t_ns)
+    for t, c in checks:
+        if t < t_first:
+            continue
+        if not c.valid:
+            out["not_visible"] += 1
+            continue
+        i = index.get(int(t))
+        if i is None or not raw.valid[i]:
+            if c.diverged:
+                out["no_pose_checks"] += 1
+            continue
+        if not ok[i]:
+            continue
+        e = float(np.linalg.norm(raw.T[i, :3, 3] - Tt[i, :3, 3]))
+        a = float(np.degrees(rotation_angle(raw.T[i, :3, :3].T @ Tt[i, :3, :3])))
+        right = e < alarm_m and a < alarm_deg
+        key = (
+            ("false_alarms" if right else "true_alarms")
+            if c.diverged
+            else ("correct_rejections" if right else "missed")
+        )
+        out[key] += 1
+    return out
+
+
+def _no_pose_s(est: Any) -> tuple[float | None, float]:
+    """(stream seconds from the first frame to the first valid pose or None, seconds of missing poses
+    after it) of a tracked pose series (one pose per frame)."""
+    if len(est) == 0 or not np.any(est.valid):
+        return None, 0.0
+    i0 = int(np.argmax(est.valid))
+    dt = float(np.median(np.diff(est.t_ns))) * 1e-9 if len(est) > 1 else 0.0
+    return (int(est.t_ns[i0]) - int(est.t_ns[0])) * 1e-9, float(np.sum(~est.valid[i0:])) * dt
+
+
 def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
     from mlrecon.eval.poses import pose_metrics, summarize
 
@@ -194,7 +278,10 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
     seconds = float(opts.get("seconds", 5 if opts.get("quick") else 10))
     first = int(opts.get("first_seed", 100))
     out: dict[str, Any] = {"seconds": seconds, "seeds": list(range(first, first + seeds)), "modes": {}}
+    alarm_m = float(opts.get("alarm_mm", 5.0)) * 1e-3
+    alarm_deg = float(opts.get("alarm_deg", 5.0))
     alarms, minutes = 0, 0.0
+    totals: dict[str, float] = {}
     for mode in str(opts.get("modes", "linear,back-and-forth,spiral")).split(","):
         runs = []
         for seed in range(first, first + seeds):
@@ -216,15 +303,33 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
             fa = sum(1 for t, c in checks if c.diverged and first_valid is not None and t > first_valid)
             alarms += fa
             minutes += seconds / 60.0
-            m["false_alarms"] = fa
+            m["alarms_all"] = fa
+            est = _poses(res, "/probe/pose/tracked")
+            cls = classify_checks(
+                checks, _poses(res, "/probe/pose/raw"), _poses(rec, "/truth/probe_pose"), alarm_m, alarm_deg
+            )
+            first_s, no_pose_s = _no_pose_s(est)
+            m.update(cls)
+            m["first_pose_s"] = first_s
+            m["no_pose_s"] = no_pose_s
+            for k, v in (*cls.items(), ("no_pose_s", no_pose_s)):
+                totals[k] = totals.get(k, 0) + v
             runs.append(m)
             if not opts.get("keep"):
                 if rec != given:
                     rec.unlink(missing_ok=True)
                 res.unlink(missing_ok=True)
         out["modes"][mode] = {"summary": summarize(runs, (*METRICS, "missing_pct")), "runs": runs}
-    out["false_alarms_per_min"] = alarms / minutes if minutes else None
-    out["goal"] = "APE_mm < 1.5 and ARE_deg < 1 per mode"
+    out["alarms_all_per_min"] = alarms / minutes if minutes else None
+    out["false_alarms_per_5min"] = totals.get("false_alarms", 0) / minutes * 5.0 if minutes else None
+    out["checks"] = totals
+    out["scanned_min"] = minutes
+    out["alarm_definition"] = (
+        f"false alarm: diverged check while /probe/pose/raw was within {alarm_m * 1e3:g} mm and "
+        f"{alarm_deg:g} deg of the truth; true alarm: diverged while valid and wrong; no_pose_checks: "
+        "diverged while the tracker had no pose"
+    )
+    out["goal"] = "APE_mm < 1.5 and ARE_deg < 1 per mode; false_alarms_per_5min <= 1"
     return out
 
 

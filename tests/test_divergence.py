@@ -121,3 +121,59 @@ def test_held_poses_release_after_max_hold() -> None:
     assert h.add(0, Pose(np.eye(4))) == []
     assert _times(h.add(150, Pose(np.eye(4)))) == [(0, True)]
     assert _times(h.flush()) == [(150, True)]
+
+
+def test_bench_classifies_alarms_by_the_truth() -> None:
+    # the bench's false-alarm definition: a diverged check while the tested pose was in fact right
+    import importlib.util
+
+    from mlrecon.eval.poses import PoseSeries
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "track.py"
+    spec = importlib.util.spec_from_file_location("bench_track_alarms", path)
+    assert spec and spec.loader
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    T = make_T(np.eye(3), [0.0, 0.0, 0.5])
+    off = make_T(np.eye(3), [0.02, 0.0, 0.5])  # 20 mm off: wrong
+    t = [0, 1, 2, 3, 4, 5, 6, 7]
+    truth = PoseSeries.from_samples((k, T, True) for k in t)
+    raw = PoseSeries.from_samples(
+        [
+            (0, T, False),
+            (1, T, True),
+            (2, T, True),
+            (3, off, True),
+            (4, off, True),
+            (5, T, False),
+            (6, T, True),
+            (7, T, True),
+        ]
+    )
+
+    def c(diverged: bool, valid: bool = True) -> DivergenceCheck:
+        return DivergenceCheck(np.zeros(3), np.zeros(3), 0.0, 0.1, diverged, valid)
+
+    checks = [
+        (0, c(True)),
+        (1, c(False)),
+        (2, c(True)),
+        (3, c(True)),
+        (4, c(False)),
+        (5, c(True)),
+        (6, c(False, False)),
+        (7, c(True)),
+    ]
+    out = mod.classify_checks(checks, raw, truth)
+    # t=0: before the first pose; 2, 7: right pose, diverged; 3: wrong, diverged; 4: wrong, consistent;
+    # 5: no pose; 6: not visible; 1: right and consistent
+    assert out == {
+        "false_alarms": 2,
+        "true_alarms": 1,
+        "no_pose_checks": 1,
+        "missed": 1,
+        "correct_rejections": 1,
+        "not_visible": 1,
+    }
+    # a looser notion of right turns the true alarm into a false one
+    assert mod.classify_checks(checks, raw, truth, alarm_m=0.03)["false_alarms"] == 3

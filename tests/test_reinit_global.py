@@ -73,3 +73,36 @@ def test_stage_emits_one_pose_per_divergence(cache: Path) -> None:
     assert len(out2) == 1 and not out2[0].payload.valid
     # a check with no frame buffered at its time
     assert not list(st.process("divergence", 99, chk))[0].payload.valid
+
+
+def test_twin_decided_by_depth_and_colour_where_the_mask_misses_the_ridge() -> None:
+    # a colour segmenter tends to leave the probe's small, differently coloured parts (the default mesh's red
+    # orientation ridge) out of its mask: the twin test must then still see the ridge in depth and colour
+    from mlrecon.geometry.transforms import make_T, so3_exp
+    from mlrecon.render.rasterizer import render
+    from mlrecon.track.twin import twin_costs
+
+    flip = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
+    sc = TestScene(width=320, height=240)
+    rng = np.random.default_rng(3)
+    decided = 0
+    for x, tilt in ((-0.04, [0.2, 0.1, 0.5]), (0.0, [0.0, 0.3, 2.5]), (0.02, [0.1, -0.2, 0.0])):
+        f = sc.render(sc.probe_pose_W(x, 0.0, np.array(tilt)), rng)
+        r = render(sc.probe, f.T_C_P, sc.K, sc.width, sc.height)
+        red = r.mask & (r.color[..., 0].astype(int) > r.color[..., 1].astype(int) + 60)
+        assert red.sum() > 10  # the ridge is in view
+        m = f.mask & ~red
+        c_true, c_twin, n = twin_costs(sc.probe, f.T_C_P, f.T_C_P @ flip, m, f.depth, sc.K, f.color)
+        assert n > 0 and c_true < c_twin
+        # the mask's silhouette alone (the older rule) cannot tell them apart as clearly
+        o_true, o_twin, _ = twin_costs(
+            sc.probe, f.T_C_P, f.T_C_P @ flip, m, f.depth, sc.K, f.color, use_mask=True
+        )
+        decided += int(c_twin - c_true > max(o_twin - o_true, 0.0) + 0.02)
+    assert decided == 3
+    # a one-pixel misalignment of the pose does not flip the decision
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.3, 2.5])), rng)
+    T = f.T_C_P.copy()
+    T[:3, 3] += T[2, 3] / sc.K[0, 0] * np.array([1.0, 0.0, 0.0])
+    c_true, c_twin, _ = twin_costs(sc.probe, T, T @ flip, f.mask, f.depth, sc.K, f.color)
+    assert c_true < c_twin

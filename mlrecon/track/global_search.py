@@ -96,6 +96,7 @@ def coarse_scores(
     trunc_m: float = 0.02,
     trunc_px: float = 20.0,
     occlusion_m: float = 0.004,
+    occluded_cost: float = OCCLUDED_COST,
 ) -> np.ndarray:
     """Cost (lower is better) of every hypothesis from its view's sparse points.
 
@@ -113,6 +114,8 @@ def coarse_scores(
         (H, W) distance (pixels) to the mask's boundary.
     K : ndarray
         (3, 3).
+    occluded_cost : float
+        Cost of a surface point hidden behind a nearer measurement by more than ``occlusion_m``.
 
     Returns
     -------
@@ -138,7 +141,7 @@ def coarse_scores(
     err = np.where(good, np.minimum(np.abs(zm - ps[..., 2]), trunc_m) / trunc_m, 1.0)
     # a model point behind a nearer measurement (the hand) is unknown, not wrong
     occluded = ins & (zm > 0) & (zm < ps[..., 2] - occlusion_m) & ~good
-    err = np.where(occluded, OCCLUDED_COST, err)
+    err = np.where(occluded, occluded_cost, err)
     uc, vc, insc = proj(pc)
     cerr = np.where(insc, np.minimum(dist_out[vc, uc], trunc_px) / trunc_px, 1.0)
     return np.asarray(err.mean(axis=1) + cerr.mean(axis=1))
@@ -207,6 +210,7 @@ def global_search(
     axis_shifts: tuple[float, ...] = (),
     axis_turns: int = 4,
     twin_check: bool = True,
+    occluded_cost: float = OCCLUDED_COST,
 ) -> SearchResult:
     """Find the object's pose from its segmentation and the depth (see the module docstring).
 
@@ -245,6 +249,8 @@ def global_search(
         180-degree twin; 4: also the quarter turns).
     twin_check : bool
         Decide between the best pose and its 180-degree twin by :func:`~mlrecon.track.twin.twin_costs`.
+    occluded_cost : float
+        Coarse cost of a model point hidden behind a nearer measurement (0: unknown, 1: as bad as a miss).
 
     Returns
     -------
@@ -285,7 +291,9 @@ def global_search(
     costs = np.empty(len(R))
     for s in range(0, len(R), 512):
         sl = slice(s, s + 512)
-        costs[sl] = coarse_scores(R[sl], t[sl], views[sl], sub, m, depth, dist_out, K)
+        costs[sl] = coarse_scores(
+            R[sl], t[sl], views[sl], sub, m, depth, dist_out, K, occluded_cost=occluded_cost
+        )
     # stage 2: a quick depth-only ICG refinement of the best coarse hypotheses, then re-scored
     depth32 = depth.astype(np.float32)
     img = color if color is not None else np.zeros(depth.shape + (3,), np.uint8)
@@ -297,7 +305,17 @@ def global_search(
         tr.reset(make_T(R[k], t[k]))
         T = tr.track(img, depth32).T
         i = vm.closest_view(T)
-        cost = coarse_scores(T[None, :3, :3], T[None, :3, 3], np.array([i]), vm, m, depth, dist_out, K)[0]
+        cost = coarse_scores(
+            T[None, :3, :3],
+            T[None, :3, 3],
+            np.array([i]),
+            vm,
+            m,
+            depth,
+            dist_out,
+            K,
+            occluded_cost=occluded_cost,
+        )[0]
         refined.append((float(cost), T))
     refined.sort(key=lambda x: x[0])
     # stage 3: full refinement and a rendered score of the best few

@@ -15,7 +15,38 @@ from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import RenderResult, render
 
 
-def _pixel_costs(
+def _match_costs(
+    r: RenderResult,
+    v: np.ndarray,
+    u: np.ndarray,
+    depth: np.ndarray,
+    color: np.ndarray | None,
+    gain: float,
+    trunc_m: float,
+    trunc_rgb: float,
+    tolerance_px: int,
+) -> np.ndarray:
+    """(N,) cost in [0, 1] of the observation near pixels (v, u) (N,) against rendering ``r`` there: the
+    truncated depth error averaged with the truncated colour error (where colour is given), the best over
+    the observed pixels within ``tolerance_px`` (a small misalignment of the pose must not decide)."""
+    H, W = depth.shape
+    ren_z = r.depth[v, u].astype(np.float64)
+    ren_c = gain * r.color[v, u].astype(np.float64)
+    best = np.ones(len(v))
+    k = int(tolerance_px)
+    for dv in range(-k, k + 1):
+        for du in range(-k, k + 1):
+            vv, uu = np.clip(v + dv, 0, H - 1), np.clip(u + du, 0, W - 1)
+            z = depth[vv, uu]
+            c = np.where(z > 0, np.minimum(np.abs(ren_z - z), trunc_m) / trunc_m, 1.0)
+            if color is not None:
+                dc = np.abs(color[vv, uu].astype(np.float64) - ren_c).sum(axis=-1)
+                c = 0.5 * c + 0.5 * np.minimum(dc, trunc_rgb) / trunc_rgb
+            best = np.minimum(best, c)
+    return best
+
+
+def _mask_costs(
     r: RenderResult,
     mask: np.ndarray,
     depth: np.ndarray,
@@ -24,15 +55,14 @@ def _pixel_costs(
     trunc_m: float,
     trunc_rgb: float,
 ) -> np.ndarray:
-    """(H, W) cost in [0, 1] of one rendering against the observation: 1 where the silhouettes disagree,
-    else the truncated depth error (where measured) averaged with the truncated colour error (where given)."""
+    """(H, W) cost of one rendering by the older rule: 1 where its silhouette and the mask disagree, else
+    the truncated depth error (where measured) averaged with the truncated colour error (where given)."""
     cost = np.where(r.mask != mask, 1.0, 0.0)
-    both = r.mask & mask
     dz = np.where(depth > 0, np.minimum(np.abs(r.depth - depth), trunc_m) / trunc_m, 0.0)
     if color is not None:
         dc = np.abs(color.astype(np.float64) - gain * r.color.astype(np.float64)).sum(axis=-1)
         dz = 0.5 * dz + 0.5 * np.minimum(dc, trunc_rgb) / trunc_rgb
-    return np.where(both, dz, cost)
+    return np.where(r.mask & mask, dz, cost)
 
 
 def twin_costs(
@@ -49,6 +79,8 @@ def twin_costs(
     differ_rgb: float = 45.0,
     trunc_m: float = 0.01,
     trunc_rgb: float = 120.0,
+    use_mask: bool = False,
+    tolerance_px: int = 1,
 ) -> tuple[float, float, int]:
     """Mean costs of poses ``T_a`` and ``T_b`` over the pixels where their renderings differ.
 
@@ -74,6 +106,13 @@ def twin_costs(
         ``differ_m`` metres or their colours by more than ``differ_rgb`` (sum of absolute RGB differences).
     trunc_m, trunc_rgb : float
         Truncation of the depth and colour errors.
+    use_mask : bool
+        Judge silhouettes by the mask (the older rule). By default the measured depth and colour judge
+        every differing pixel and the mask only the pixels without depth: a segmenter's mask tends to
+        miss exactly the small, differently coloured parts (a red ridge, a marker) that tell the twins
+        apart.
+    tolerance_px : int
+        Each rendered pixel is matched with the best observed pixel within this many pixels.
 
     Returns
     -------
@@ -102,6 +141,21 @@ def twin_costs(
         if np.any(seen):
             ren = 0.5 * (ra.color[seen].astype(np.float64) + rb.color[seen])
             gain = float(color[seen].mean()) / max(float(ren.mean()), 1.0)
-    ca = _pixel_costs(ra, m, depth, color, gain, trunc_m, trunc_rgb)[differ].mean()
-    cb = _pixel_costs(rb, m, depth, color, gain, trunc_m, trunc_rgb)[differ].mean()
-    return float(ca), float(cb), n
+    if use_mask:
+        ca = _mask_costs(ra, m, depth, color, gain, trunc_m, trunc_rgb)[differ].mean()
+        cb = _mask_costs(rb, m, depth, color, gain, trunc_m, trunc_rgb)[differ].mean()
+        return float(ca), float(cb), n
+    # each differing pixel is drawn by one rendering (or both, differently): the observation there matches
+    # the one that draws it (cost of a = its mismatch) or not (cost of a = 1 - b's mismatch, where only b
+    # draws it); pixels without measured depth and colour fall back to the mask's silhouette
+    v, u = np.nonzero(differ)
+    ma = _match_costs(ra, v, u, depth, color, gain, trunc_m, trunc_rgb, tolerance_px)
+    mb = _match_costs(rb, v, u, depth, color, gain, trunc_m, trunc_rgb, tolerance_px)
+    in_a, in_b = ra.mask[v, u], rb.mask[v, u]
+    ca = np.where(in_a, ma, 1.0 - mb)
+    cb = np.where(in_b, mb, 1.0 - ma)
+    if color is None:
+        blind = depth[v, u] <= 0
+        ca = np.where(blind, (in_a != m[v, u]).astype(float), ca)
+        cb = np.where(blind, (in_b != m[v, u]).astype(float), cb)
+    return float(ca.mean()), float(cb.mean()), n
