@@ -4,13 +4,15 @@ Protocol (paper Table 2, on simulated data): 5 free-scanning trials of 60 s at 3
 in training (training draws all its scans from one generator seeded with the training seed, 0 by default;
 these trials use seeds 1000..1004), clean trajectories from the simulator's trajectory model
 (:func:`mlrecon.refine.trajectories.make_sim_trajectory`, mode ``free``), noisy input from the tracker error
-model of :mod:`mlrecon.refine.noise` (not real tracker output). Every method gets the
+model of :mod:`mlrecon.refine.noise` fitted to our tracker's residuals (``error_model=hand``: the hand-set
+model), not real tracker output. Every method gets the
 same noisy sequence with its missing frames; metrics from :func:`mlrecon.eval.poses.pose_metrics` (missing
 frames are not scored), reported as [mean, std] over the trials. Timing: offline refiner inference on a
 10,000-frame sequence against the median filter on the same sequence, best of 3 each.
 
 Options (``-o KEY=VALUE``): ``trials`` (5), ``seconds`` (60), ``model`` (ONNX path), ``timing_frames``
-(10000), ``seed0`` (1000), ``source`` (``sim`` or ``own``: the refiner's own trajectory model).
+(10000), ``seed0`` (1000), ``source`` (``sim`` or ``own``: the refiner's own trajectory model),
+``error_model`` (``fitted`` or ``hand``).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from mlrecon.eval.poses import PoseSeries, pose_metrics
 from mlrecon.refine.baselines import kalman_filter, mean_filter, median_filter, one_euro_filter
 from mlrecon.refine.dataset import Scan, make_scan
 from mlrecon.refine.inference import DEFAULT_MODEL, OnlineRefiner, OnnxRefiner, refine_sequence
+from mlrecon.refine.noise import TrackerErrorModel, fitted_error_model
 
 KEYS = ("APE_mm", "ARE_deg", "MD_mm", "MRE_deg")
 
@@ -37,13 +40,13 @@ def _series(t: np.ndarray, T: np.ndarray, valid: np.ndarray) -> PoseSeries:
 def _online(refiner: OnnxRefiner, t: np.ndarray, T: np.ndarray, valid: np.ndarray) -> np.ndarray:
     online = OnlineRefiner(refiner, window=256, latency=30)
     out = T.copy()
-    items = []
+    items: list[tuple[object, np.ndarray | None]] = []
     for i in range(len(t)):
         items += online.push(i, float(t[i]), T[i] if valid[i] else None)
     items += online.flush()
-    for i, Ti in items:
+    for key, Ti in items:
         if Ti is not None:
-            out[int(i)] = Ti  # type: ignore[call-overload]
+            out[int(key)] = Ti  # type: ignore[call-overload]
     return out
 
 
@@ -77,12 +80,18 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     seed0 = int(options.get("seed0", 1000))
     model = Path(str(options.get("model", DEFAULT_MODEL)))
     source = str(options.get("source", "sim"))
+    which = str(options.get("error_model", "fitted"))
+    if which not in ("fitted", "hand"):
+        raise ValueError(f"option error_model={which}: expected fitted or hand")
+    err = fitted_error_model() if which == "fitted" else TrackerErrorModel()
     refiner = OnnxRefiner(model)
     methods = _methods(refiner)
     per: dict[str, list[dict[str, Any]]] = {k: [] for k in methods}
     scans: list[Scan] = []
     for k in range(trials):
-        scan = make_scan(np.random.default_rng(seed0 + k), mode="free", seconds=seconds, source=source)
+        scan = make_scan(
+            np.random.default_rng(seed0 + k), mode="free", seconds=seconds, model=err, source=source
+        )
         scans.append(scan)
         truth = _series(scan.t, scan.clean, np.ones(len(scan.t), bool))
         for name, fn in methods.items():
@@ -97,7 +106,7 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     }
     # Timing on one long sequence (concatenated free scans).
     rng = np.random.default_rng(seed0 + 100)
-    long = make_scan(rng, mode="free", seconds=n_time / 30.0 + 1, source=source)
+    long = make_scan(rng, mode="free", seconds=n_time / 30.0 + 1, model=err, source=source)
     t, T, v = long.t[:n_time], long.noisy[:n_time], long.valid[:n_time]
     refine_sequence(refiner, t, T, v)  # warm-up
     t_ref = _best_of(lambda: refine_sequence(refiner, t, T, v))
@@ -120,7 +129,8 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
             "mode": "free",
             "trajectories": source,
             "seeds": [seed0 + k for k in range(trials)],
-            "input": "tracker error model (mlrecon.refine.noise), not real tracker output",
+            "input": f"tracker error model ({which}: mlrecon.refine.noise), not real tracker output",
+            "error_model": err.to_dict(),
             "windows": {"mean": 15, "median": 15},
             "online": {"window": 256, "latency_frames": 30},
             "model": str(model),

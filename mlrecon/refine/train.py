@@ -21,7 +21,7 @@ import torch
 from mlrecon.refine.dataset import WindowSampler, make_scan
 from mlrecon.refine.losses import WEIGHTS, refiner_loss
 from mlrecon.refine.network import PoseRefinerNet, RefinerConfig
-from mlrecon.refine.noise import TrackerErrorModel
+from mlrecon.refine.noise import TrackerErrorModel, fitted_error_model
 
 ONNX_INPUT = "poses_normalised"
 ONNX_OUTPUTS = ("stage1", "stage2")
@@ -71,8 +71,9 @@ class TrainConfig:
         return RefinerConfig(self.channels1, self.channels2, self.kernel)
 
     def error_model(self) -> TrackerErrorModel:
-        """The error model of the training inputs: the tracker model with this config's spike rate."""
-        return dataclasses.replace(TrackerErrorModel(), spike_rate_hz=self.spike_rate_hz)
+        """The error model of the training inputs: the model fitted to our tracker
+        (:func:`mlrecon.refine.noise.fitted_error_model`) with this config's spike rate."""
+        return dataclasses.replace(fitted_error_model(), spike_rate_hz=self.spike_rate_hz)
 
 
 def _deterministic(seed: int) -> None:
@@ -163,7 +164,7 @@ def write_metadata(
     meta = {
         "train_config": dataclasses.asdict(cfg),
         "loss_weights": WEIGHTS,
-        "error_model": dataclasses.asdict(error_model),
+        "error_model": error_model.to_dict(),
         "receptive_fields_frames": list(cfg.network().receptive_fields()),
         "s_p_m": 0.1,
         "torch": torch.__version__,
