@@ -177,3 +177,35 @@ def test_bench_classifies_alarms_by_the_truth() -> None:
     }
     # a looser notion of right turns the true alarm into a false one
     assert mod.classify_checks(checks, raw, truth, alarm_m=0.03)["false_alarms"] == 3
+
+
+@pytest.mark.parametrize("with_color", [True, False])
+def test_detector_twin_test(tmp_path: Path, with_color: bool) -> None:
+    # the centroid test cannot see a pose turned by 180 degrees about the probe axis; the twin test can,
+    # after twin_checks consecutive checks, and leaves the right pose alone
+    from mlrecon.geometry.transforms import so3_exp
+    from mlrecon.stages.detect import TWIN_REASON
+
+    rng = np.random.default_rng(0)
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.3, 2.5])), rng)
+    st = _detector(tmp_path)
+    st.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
+    twin = f.T_C_P @ make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
+
+    def run(t: int, T: np.ndarray) -> DivergenceCheck:
+        if with_color:
+            st.process("color", t, Image(f.color, "rgb8"))
+        st.process("depth", t, Image(f.depth, "32FC1"))
+        st.process("pose", t, Pose(T))
+        out = list(st.process("mask", t, Image(f.mask.astype(np.uint8) * 255, "mono8")))
+        return out[0].payload
+
+    assert not any(run(t, f.T_C_P).diverged for t in (1, 2, 3))
+    first = run(4, twin)
+    assert not first.diverged and first.reason == "consistent"  # one check is not enough
+    second = run(5, twin)
+    assert second.diverged and second.reason == TWIN_REASON
+    assert second.distance_m < second.threshold_m  # the centroids agree: only the twin test saw it
+    # the count starts again after a right pose
+    assert not run(6, twin).diverged and not run(7, f.T_C_P).diverged and not run(8, twin).diverged

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from mlrecon.geometry.transforms import make_T, so3_exp
 from mlrecon.render.mesh import bounding_box_dims
 from mlrecon.render.rasterizer import render
 from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
@@ -19,6 +20,9 @@ from mlrecon.track.divergence import (
     visual_centroid,
 )
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
+from mlrecon.track.twin import twin_costs
+
+TWIN_REASON = "the 180-degree twin fits better"
 
 
 @register_stage("detect.divergence")
@@ -27,7 +31,14 @@ class DivergenceDetector(Stage):
     tracked centroid (the probe mesh at the tracked pose of the same frame); divergence when their distance
     exceeds (||d_M|| / 2) * eta + delta_0. Runs at the mask's cadence (about 3 Hz) and publishes every check.
     A tracker without a pose while the probe is visible counts as diverged (it needs a (re)initialisation);
-    a probe that is not visible gives an invalid, non-diverged check."""
+    a probe that is not visible gives an invalid, non-diverged check.
+
+    Besides the paper's centroid test, which cannot see a pose turned by 180 degrees about the probe's long
+    axis (its centroid is nearly the same), the twin test (``twin_check``) compares the tracked pose with
+    its 180-degree twin on the pixels where their renderings differ (:func:`~mlrecon.track.twin.twin_costs`,
+    with the colour frame where ``color`` is wired): when the twin costs less by more than ``twin_margin``
+    on ``twin_checks`` consecutive checks, over at least ``twin_min_pixels`` differing pixels, the check is
+    diverged with the reason "the 180-degree twin fits better" and the tracker is re-initialised."""
 
     @property
     def pv(self) -> dict[str, Any]:
@@ -38,6 +49,7 @@ class DivergenceDetector(Stage):
         "depth": InputPort(Image, "depth (32FC1, metres)"),
         "calibration": InputPort(CameraInfo, "camera intrinsics"),
         "pose": InputPort(Pose, "tracked pose T_C_P at the frame times (the tracker's raw output)"),
+        "color": InputPort(Image, "RGB frames (rgb8) for the twin test", optional=True),
     }
     outputs = {
         "divergence": OutputPort(DivergenceCheck, "every check: centroids, distance, threshold, verdict")
@@ -54,6 +66,10 @@ class DivergenceDetector(Stage):
             "visible: mean of the rendered visible surface (matches c_vis); bbox: bounding-box centre",
             choices=("visible", "bbox"),
         ),
+        "twin_check": Param(bool, True, "also test the tracked pose against its 180-degree twin"),
+        "twin_margin": Param(float, 0.2, "twin test: cost difference (0..1) the twin must win by", min=0.0),
+        "twin_min_pixels": Param(int, 20, "twin test: fewest differing pixels to decide", min=1),
+        "twin_checks": Param(int, 2, "twin test: consecutive checks the twin must win", min=1),
     }
 
     def setup(self) -> None:
@@ -66,7 +82,24 @@ class DivergenceDetector(Stage):
         self.masks = TimeBuffer(8)
         self.depths = TimeBuffer(16)
         self.poses = TimeBuffer(64)
+        self.colors = TimeBuffer(16)
         self.done: set[int] = set()
+        self.twin_wins = 0
+        self.flip = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
+
+    def _twin_fits_better(self, pose: Pose, mask: np.ndarray, depth: np.ndarray, t: int) -> bool:
+        """One twin test (see the class docstring); True when the twin has won ``twin_checks`` in a row."""
+        assert self.K is not None
+        c = self.colors.get(t)
+        color = c.data if isinstance(c, Image) else None
+        T = np.asarray(pose.T, float)
+        own, twin, n = twin_costs(self.mesh, T, T @ self.flip, mask != 0, depth, self.K, color)
+        won = n >= int(self.pv["twin_min_pixels"]) and own - twin > float(self.pv["twin_margin"])
+        self.twin_wins = self.twin_wins + 1 if won else 0
+        if self.twin_wins >= int(self.pv["twin_checks"]):
+            self.twin_wins = 0
+            return True
+        return False
 
     def _centroid_tracked(self, pose: Pose) -> np.ndarray | None:
         if not pose.valid:
@@ -95,6 +128,11 @@ class DivergenceDetector(Stage):
             m.data, d.data, self.K, self.pv["d_min"], self.pv["d_max"], int(self.pv["min_pixels"])
         )
         v = check(c_vis, self._centroid_tracked(p), self.threshold)
+        if v.valid and not v.diverged and bool(self.pv["twin_check"]):
+            if self._twin_fits_better(p, m.data, d.data, t):
+                v.diverged, v.reason = True, TWIN_REASON
+        elif v.diverged or not v.valid:
+            self.twin_wins = 0
         msg = DivergenceCheck(v.visual, v.tracked, v.distance_m, v.threshold_m, v.diverged, v.valid, v.reason)
         return [Out("divergence", t, msg)]
 
@@ -104,7 +142,9 @@ class DivergenceDetector(Stage):
             self.K = np.asarray(payload.K, float)
             self.size = (int(payload.width), int(payload.height))
             return []
-        {"mask": self.masks, "depth": self.depths, "pose": self.poses}[port].put(t, payload)
+        {"mask": self.masks, "depth": self.depths, "pose": self.poses, "color": self.colors}[port].put(
+            t, payload
+        )
         if port == "mask" or t in self.masks.items:
             return self._try(t)
         return []
