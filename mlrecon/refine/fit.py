@@ -22,7 +22,10 @@ model in turn:
 5. **Spread**: the relative spread of the per-scan residual std about the pooled one (a uniform factor in
    ``[1 - spread, 1 + spread]`` has std ``spread / sqrt(3)``).
 
-Ranges in the model (AR coefficients, correlation time) are the per-axis fitted values' min..max.
+Ranges in the model (AR coefficients, correlation time) are the per-axis fitted values' min..max (the
+correlation time over the axes where the bias holds at least a tenth of the variance); spike durations and
+magnitudes span the 10th to 90th percentiles (min..max under 10 spikes); missing-span lengths keep the
+shortest and the mean (the model draws lengths uniformly).
 """
 
 from __future__ import annotations
@@ -247,7 +250,17 @@ def fit_error_model(
         d = TrackerErrorModel()
         spike_frames, spike_m, spike_rad, spike_axes = d.spike_frames, d.spike_m, d.spike_rad, d.spike_axes
     gaps = np.array(gap_lengths, float)
-    gap_frames = (int(gaps.min()), int(gaps.max())) if gaps.size else TrackerErrorModel().gap_frames
+    # The model draws lengths uniformly: keep the shortest and the mean (a few long re-initialisations
+    # would otherwise set the upper end and multiply the missing frames).
+    gap_frames = (
+        (int(gaps.min()), max(int(gaps.min()), int(round(2 * gaps.mean() - gaps.min()))))
+        if gaps.size
+        else TrackerErrorModel().gap_frames
+    )
+    # The correlation time is only defined where the bias carries a share of the variance.
+    share = sb**2 / np.maximum(sj**2 + sb**2, 1e-30)
+    taus = tau[share >= 0.1]
+    tau_range = (float(taus.min()), float(taus.max())) if taus.size else TrackerErrorModel().bias_tau_s
     model = TrackerErrorModel(
         jitter_m=(float(sj[0]), float(sj[1]), float(sj[2])),
         jitter_rot_rad=(float(sj[3]), float(sj[4]), float(sj[5])),
@@ -255,7 +268,7 @@ def fit_error_model(
         jitter_ar_rot=(float(phi[3:].min()), float(phi[3:].max())),
         bias_m=(float(sb[0]), float(sb[1]), float(sb[2])),
         bias_rot_rad=(float(sb[3]), float(sb[4]), float(sb[5])),
-        bias_tau_s=(float(tau.min()), float(tau.max())),
+        bias_tau_s=tau_range,
         offset_m=(float(offset[0]), float(offset[1]), float(offset[2])),
         offset_rot_rad=(float(offset[3]), float(offset[4]), float(offset[5])),
         spike_rate_hz=len(spikes) / max(tracked_s, 1e-9),
@@ -283,6 +296,7 @@ def fit_error_model(
             "jitter_ar": phi.tolist(),
             "bias_std": sb.tolist(),
             "bias_tau_s": tau.tolist(),
+            "bias_share": share.tolist(),
             "offset": offset.tolist(),
             "residual_std": pooled.tolist(),
         },
