@@ -29,14 +29,14 @@ Dice >= 0.85 and ASD < 1 mm). ``pass_all`` is the paper's protocol (``est_vs_tru
 
 Options (``-o KEY=VALUE``): ``trials`` (3; quick 1), ``first_seed`` (700), ``phantoms`` (A,B,C),
 ``resolution`` (640x480), ``mode_A`` / ``seconds_A`` etc. (override the plan), ``probe_mesh`` (an STL for
-simulator and pipeline), ``keep=DIR`` (keep recordings and volumes there), ``workdir=DIR`` (scratch, default a
+simulator and pipeline), ``keep=DIR`` (work there and keep the recordings and volumes; outputs already there
+are reused, so a second run only re-evaluates), ``workdir=DIR`` (scratch, emptied per trial; default a
 temporary folder).
 """
 
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -52,9 +52,11 @@ PLAN: dict[str, tuple[str, float]] = {"A": ("linear", 10.0), "B": ("linear", 8.0
 DICE_MIN, ASD_MAX_MM = 0.85, 1.0
 COMPARISONS = (
     "est_vs_true",
+    "est_vs_true_unregistered",
     "est_vs_labels",
     "true_vs_labels",
     "labels_est_vs_true",
+    "labels_est_vs_true_registered",
     "labels_true_vs_labels",
 )
 
@@ -80,7 +82,45 @@ def _frame_error(T_est: np.ndarray, T_true: np.ndarray, ok: np.ndarray, w: int, 
     return {"mean": float(e.mean()), "max": float(e.max())}
 
 
-def _label_comparison(rec_path: Path, out_path: Path, truth_vol: Any) -> dict[str, Any]:
+def _rigid_summary(T: np.ndarray, vol: Any, cov: np.ndarray) -> dict[str, float]:
+    """Size of a registration correction: rotation (deg) and mean displacement of the covered voxels (mm)."""
+    from mlrecon.eval.volume import voxel_to_world
+    from mlrecon.geometry.transforms import rotation_angle
+
+    z, y, x = np.nonzero(cov[::4, ::4, ::4])
+    p = voxel_to_world(vol) @ np.stack([4 * x, 4 * y, 4 * z, np.ones_like(x)]).astype(float)
+    d = np.linalg.norm((T @ p - p)[:3], axis=0)
+    return {
+        "rotation_deg": float(np.degrees(rotation_angle(T[:3, :3]))),
+        "displacement_mean_mm": float(d.mean() * 1e3) if d.size else 0.0,
+    }
+
+
+def _swept_fractions(truth: np.ndarray, cov_est: np.ndarray, cov_true: np.ndarray) -> dict[str, Any]:
+    """Per truth component: the fraction of its voxels within one voxel of a pixel hit (not only hole-filled)
+    in the estimated-pose and the true-pose volume (a tracking loss leaves structures half swept)."""
+    from scipy import ndimage
+
+    from mlrecon.eval.volume import STRUCTURES
+
+    k = np.ones((3, 3, 3), bool)
+    he = ndimage.binary_dilation(cov_est > 0, structure=k)
+    ht = ndimage.binary_dilation(cov_true > 0, structure=k)
+    out: dict[str, Any] = {}
+    for cls, name in STRUCTURES.items():
+        tl, n = ndimage.label(truth == cls, structure=k)
+        for comp, box in enumerate(ndimage.find_objects(tl), start=1):
+            if box is None:
+                continue
+            m = tl[box] == comp
+            out[f"{name}{comp}"] = {
+                "est": round(float(he[box][m].mean()), 3),
+                "true": round(float(ht[box][m].mean()), 3),
+            }
+    return out
+
+
+def _label_comparison(rec_path: Path, out_path: Path, truth_vol: Any, T_reg: np.ndarray) -> dict[str, Any]:
     """Label slices compounded with estimated and true poses; their per-structure comparisons."""
     from mlrecon.compound.grid import grid_from_frames
     from mlrecon.compound.labels import compound_labels
@@ -107,23 +147,39 @@ def _label_comparison(rec_path: Path, out_path: Path, truth_vol: Any) -> dict[st
     T_e, ok_e, _, _ = image_to_camera(est_rec, 0.1)
     ok = ok_t & ok_e
     h, w = true_rec.frames.shape[1:]
-    grid = grid_from_frames(np.concatenate([T_t[ok], T_e[ok]]), w, h, np.full(3, 0.0005), max_extent=1.0)
+    grid = grid_from_frames(np.concatenate([T_t[ok_t], T_e[ok]]), w, h, np.full(3, 0.0005), max_extent=1.0)
     classes = [c for c in STRUCTURES if np.any(true_rec.frames == c)]
     from mlrecon.cli.compound import _backend
 
     be = _backend("auto", False)
     lv_t = compound_labels(true_rec.frames[ok], T_t[ok], grid, classes, backend=be)
+    # all frames with the true poses, for what the compounding grid alone costs
+    lv_all = compound_labels(true_rec.frames[ok_t], T_t[ok_t], grid, classes, backend=be)
     lv_e = compound_labels(true_rec.frames[ok], T_e[ok], grid, classes, backend=be)
     target = Volume(np.zeros(grid.shape, np.uint8), grid.spacing, np.asarray(grid.origin, float))
     from mlrecon.cli.eval_volume import phantom_pose
 
     truth = resample_labels(truth_vol, target, phantom_pose(rec_path))
     sp = np.asarray(grid.spacing, float)
+    # the estimated-pose label volume moved by the intensity volumes' registration
+    from mlrecon.eval.volume import resample_volume
+
+    moved = {
+        c: resample_volume(Volume(m.astype(np.uint8), target.spacing, target.origin), target, T_reg) > 0
+        for c, m in lv_e.masks.items()
+    }
+    moved_cov = (
+        resample_volume(Volume(lv_e.covered.astype(np.uint8), target.spacing, target.origin), target, T_reg)
+        > 0
+    )
     return {
+        "labels_est_vs_true_registered": evaluate_label_volumes(
+            moved, moved_cov, truth, sp, reference=lv_t.masks, reference_covered=lv_t.covered
+        ),
         "labels_est_vs_true": evaluate_label_volumes(
             lv_e.masks, lv_e.covered, truth, sp, reference=lv_t.masks, reference_covered=lv_t.covered
         ),
-        "labels_true_vs_labels": evaluate_label_volumes(lv_t.masks, lv_t.covered, truth, sp),
+        "labels_true_vs_labels": evaluate_label_volumes(lv_all.masks, lv_all.covered, truth, sp),
         "frame_error_mm": _frame_error(T_e, T_t, ok, w, h),
         "frames_scored": int(ok.sum()),
     }
@@ -132,8 +188,15 @@ def _label_comparison(rec_path: Path, out_path: Path, truth_vol: Any) -> dict[st
 def _trial(phantom: str, seed: int, opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
     from mlrecon.cli.eval_volume import phantom_pose
     from mlrecon.cli.run_report import pose_report
-    from mlrecon.eval.volume import evaluate, labels_path_for, resample_labels, resample_volume
+    from mlrecon.eval.volume import (
+        evaluate,
+        labels_path_for,
+        register_rigid,
+        resample_labels,
+        resample_volume,
+    )
     from mlrecon.io.volume_io import coverage_path, read_volume
+    from mlrecon.runtime.messages import Volume
 
     mode, seconds = PLAN[phantom]
     mode = str(opts.get(f"mode_{phantom}", mode))
@@ -147,43 +210,65 @@ def _trial(phantom: str, seed: int, opts: dict[str, Any], workdir: Path) -> dict
     sim += ["--resolution", str(opts.get("resolution", "640x480")), "--out", str(rec)]
     if mesh:
         sim += ["--probe-mesh", str(mesh)]
-    _mlrecon(*sim)
+    if not rec.is_file():
+        _mlrecon(*sim)
     run = ["run", str(REPO / "pipeline.yaml"), "--input", str(rec), "--output", str(out)]
     if mesh:
         run += ["--set", f"probe.mesh={mesh}"]
-    _mlrecon(*run)
-    est_vol = out.with_name(out.name.split(".")[0] + ".volume.nrrd")  # where sink.volume writes it
-    _mlrecon(
-        "compound",
-        "--input",
-        str(rec),
-        "--out",
-        str(true_vol),
-        "--pose-channel",
-        "/truth/probe_pose",
-        "--calibration-channel",
-        "/truth/image_to_probe",
-        "--json",
-    )
+    pipe_vol = out.with_name(out.name.split(".")[0] + ".volume.nrrd")  # where sink.volume writes it
+    est_vol = workdir / f"{phantom}_{seed}.est.nrrd"
+    if not (out.is_file() and pipe_vol.is_file()):
+        est_vol.unlink(missing_ok=True)
+        try:
+            _mlrecon(*run)
+        except RuntimeError:
+            out.unlink(missing_ok=True)  # never reuse a partial run
+            pipe_vol.unlink(missing_ok=True)
+            raise
+    # The refined poses of OUT compounded again with the compound stage's settings, for the coverage (hit
+    # count) volume the pipeline does not write; checked against the pipeline's volume below.
+    for src, dst, ch, cal in (
+        (rec, true_vol, "/truth/probe_pose", "/truth/image_to_probe"),
+        (out, est_vol, "/probe/pose/refined", "/calibration/image_to_probe"),
+    ):
+        if not dst.is_file():
+            _mlrecon(
+                "compound", "--input", str(src), "--out", str(dst), "--pose-channel", ch,
+                "--calibration-channel", cal, "--json",
+            )  # fmt: skip
     labels = read_volume(labels_path_for(rec))
     T_C_Ph = phantom_pose(rec)
-    ve, vt = read_volume(est_vol), read_volume(true_vol)
+    ve, vt, vp = read_volume(est_vol), read_volume(true_vol), read_volume(pipe_vol)
     cov_t = read_volume(coverage_path(true_vol)).data
-    cov_e_p = coverage_path(est_vol)
-    cov_e = read_volume(cov_e_p).data if cov_e_p.is_file() else None
+    cov_e = read_volume(coverage_path(est_vol)).data
     truth_e = resample_labels(labels, ve, T_C_Ph)
     truth_t = resample_labels(labels, vt, T_C_Ph)
     res: dict[str, Any] = {"phantom": phantom, "seed": seed, "mode": mode, "seconds": seconds}
-    res["est_vs_true"] = evaluate(
-        ve,
-        truth_e,
-        coverage=cov_e,
-        reference=resample_volume(vt, ve),
-        reference_coverage=resample_volume(read_volume(coverage_path(true_vol)), ve),
+    res["pipeline_volume_within_1"] = (
+        float(np.mean(np.abs(vp.data.astype(int) - ve.data.astype(int)) <= 1))
+        if vp.data.shape == ve.data.shape
+        else None
+    )
+    T_reg = register_rigid(ve, vt, moving_coverage=cov_e, fixed_coverage=cov_t)
+    res["registration"] = _rigid_summary(T_reg, vt, cov_t)
+
+    def on_true_grid(T: np.ndarray | None) -> tuple[Volume, np.ndarray]:
+        data = resample_volume(ve, vt, T)
+        cov = resample_volume(Volume(cov_e, ve.spacing, ve.origin, ve.direction), vt, T)
+        return Volume(data, vt.spacing, vt.origin, vt.direction), cov
+
+    reg, reg_cov = on_true_grid(T_reg)
+    raw, raw_cov = on_true_grid(None)
+    res["est_vs_true"] = evaluate(reg, truth_t, coverage=reg_cov, reference=vt.data, reference_coverage=cov_t)
+    res["est_vs_true_unregistered"] = evaluate(
+        raw, truth_t, coverage=raw_cov, reference=vt.data, reference_coverage=cov_t
     )
     res["est_vs_labels"] = evaluate(ve, truth_e, coverage=cov_e)
     res["true_vs_labels"] = evaluate(vt, truth_t, coverage=cov_t)
-    res.update(_label_comparison(rec, out, labels))
+    swept = _swept_fractions(truth_t, raw_cov, cov_t)
+    names = {f"{m.name}{m.component}" for m in res["est_vs_true"] + res["est_vs_true_unregistered"]}
+    res["swept"] = {k: v for k, v in swept.items() if k in names}
+    res.update(_label_comparison(rec, out, labels, T_reg))
     poses = pose_report(out, rec)
     res["poses"] = {
         ch.rsplit("/", 1)[-1]: {k: poses[ch].get(k) for k in ("APE_mm", "ARE_deg", "MD_mm", "missing_pct")}
@@ -201,15 +286,9 @@ def _trial(phantom: str, seed: int, opts: dict[str, Any], workdir: Path) -> dict
             }
             for m in res[c]
         ]
-    keep = opts.get("keep")
-    if keep:
-        k = Path(str(keep))
-        k.mkdir(parents=True, exist_ok=True)
-        for p in (rec, est_vol, true_vol, coverage_path(true_vol), labels_path_for(rec)):
-            if p.is_file() and p.parent != k:
-                shutil.copy2(p, k / p.name)
-    for p in workdir.glob(f"{phantom}_{seed}*"):
-        p.unlink(missing_ok=True)
+    if not opts.get("keep"):
+        for p in workdir.glob(f"{phantom}_{seed}*"):
+            p.unlink(missing_ok=True)
     return res
 
 
@@ -239,7 +318,7 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     trials = int(options.get("trials", 1 if quick else 3))
     first = int(options.get("first_seed", 700))
     phantoms = [p.strip() for p in str(options.get("phantoms", "A,B,C")).split(",") if p.strip()]
-    base = options.get("workdir")
+    base = options.get("keep") or options.get("workdir")
     tmp = None if base else tempfile.TemporaryDirectory(prefix="mlrecon_recon_")
     workdir = Path(str(base)) if base else Path(tmp.name)  # type: ignore[union-attr]
     workdir.mkdir(parents=True, exist_ok=True)
@@ -262,13 +341,21 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
             for k in range(trials):
                 seed = first + k
                 print(f"bench reconstruction: phantom {ph} seed {seed}", file=sys.stderr, flush=True)
-                trials_out.append(_trial(ph, seed, options, workdir))
-            summary = {c: _summary([r for t in trials_out for r in t[c]]) for c in COMPARISONS}
+                try:
+                    trials_out.append(_trial(ph, seed, options, workdir))
+                except RuntimeError as e:  # a failed run is reported, not hidden; the others go on
+                    trials_out.append({"phantom": ph, "seed": seed, "error": str(e)[-600:]})
+            ok = [t for t in trials_out if "error" not in t]
+            summary = {c: _summary([r for t in ok for r in t[c]]) for c in COMPARISONS}
+            summary["trials_failed"] = len(trials_out) - len(ok)
             out["phantoms"][ph] = {"summary": summary, "trials": trials_out}
     finally:
         if tmp is not None:
             tmp.cleanup()
-    out["pass_all"] = all(v["summary"]["est_vs_true"]["pass"] for v in out["phantoms"].values())
+    out["pass_all"] = all(
+        v["summary"]["est_vs_true"]["pass"] and not v["summary"]["trials_failed"]
+        for v in out["phantoms"].values()
+    )
     out["pass_labels_all"] = all(v["summary"]["labels_est_vs_true"]["pass"] for v in out["phantoms"].values())
     return out
 

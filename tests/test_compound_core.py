@@ -184,3 +184,24 @@ def test_reconstructor_refuses_empty_volume() -> None:
     r.add_frames(np.full((1, 8, 8), 9, np.uint8), T[None])
     with pytest.raises(UserError, match="empty"):
         r.finish()
+
+
+def test_frame_poses_skip_the_settling_after_a_reacquisition() -> None:
+    ms = 1_000_000
+    times = np.arange(0, 1000, 33, dtype=np.int64) * ms  # 30 Hz poses
+    valid = np.ones(times.size, bool)
+    valid[10:15] = False  # lost 330 .. 462 ms, regained at 495 ms
+    Ts = np.tile(np.eye(4), (times.size, 1, 1))
+    frames = np.arange(0, 1000, 50, dtype=np.int64) * ms
+    plain = poses_at(frames, 0.0, times, Ts, valid, max_gap_s=0.1)
+    fp = poses_at(frames, 0.0, times, Ts, valid, max_gap_s=0.1, settle_s=0.1)
+    assert plain.settling == 0
+    t = frames / ms
+    settling = (t >= 495) & (t < 595)  # a stream that starts valid has nothing to settle
+    assert fp.ok.tolist() == (plain.ok & ~settling).tolist()
+    assert fp.settling == int(np.sum(plain.ok & settling)) == 2  # 500, 550 ms
+    late = valid.copy()
+    late[:3] = False  # the tracker first finds the probe at 99 ms
+    fl = poses_at(frames, 0.0, times, Ts, late, max_gap_s=0.1, settle_s=0.1)
+    assert not fl.ok[(t >= 99) & (t < 199)].any() and fl.ok[(t >= 200) & (t < 300)].all()
+    assert fp.missing == plain.missing and fp.gap == plain.gap

@@ -119,3 +119,20 @@ def test_segmentation_does_not_leak_into_the_uncovered_band() -> None:
     t = labels == 2
     leak = segment_component(plain, t, labels == 1, data, tissue_level=float(np.median(plain[labels == 1])))
     assert leak.sum() > 1.6 * t.sum()  # measured: about twice the lesion
+
+
+def test_rigid_registration_recovers_a_shift() -> None:
+    from scipy import ndimage
+
+    from mlrecon.eval.volume import register_rigid
+
+    rng = np.random.default_rng(3)
+    tex = ndimage.gaussian_filter(rng.normal(size=(40, 44, 48)), 2.0)
+    data = np.clip(120 + 600 * tex, 1, 255).astype(np.uint8)
+    fixed = Volume(data, np.full(3, 0.0005), np.zeros(3))
+    moving = Volume(data, np.full(3, 0.0005), np.array([0.0015, -0.0005, 0.0]))  # content moved 1.5 mm
+    T = register_rigid(moving, fixed, n_samples=8000)
+    np.testing.assert_allclose(T[:3, 3], [-0.0015, 0.0005, 0.0], atol=2e-4)
+    np.testing.assert_allclose(T[:3, :3], np.eye(3), atol=0.01)
+    same = register_rigid(fixed, fixed, n_samples=8000)
+    np.testing.assert_allclose(same, np.eye(4), atol=1e-3)

@@ -65,6 +65,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="skip frames whose neighbouring poses are more than this apart, s (default 0.1)",
     )
     p.add_argument(
+        "--settle",
+        type=float,
+        default=0.2,
+        help="recordings: skip frames this soon after the pose was regained after a missing pose, s "
+        "(default 0.2, as the pipeline's compound stage)",
+    )
+    p.add_argument(
         "--max-memory-mb",
         type=float,
         default=4096.0,
@@ -143,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
             settings,
             spacing_m=(args.spacing or 0.5) * 1e-3,
             max_gap_s=args.max_gap,
+            settle_s=args.settle,
             backend=backend,
             progress=progress,
         )

@@ -7,7 +7,12 @@ skipped, and counted, when
 
 * a bracketing sample is a missing pose (``valid`` false), or the time lies outside the pose stream
   (``"missing"``);
-* the two samples are more than ``max_gap_s`` apart (``"gap"``).
+* the two samples are more than ``max_gap_s`` apart (``"gap"``);
+* the time lies less than ``settle_s`` after the tracker regained the pose, i.e. after the first valid
+  sample that follows a missing pose (``"settling"``; a stream that starts valid has nothing to settle).
+  A tracker that has just been re-initialised converges over a few frames (measured: 17 deg, then 11,
+  4.5, 1.3 deg of rotation error in the frames after a re-initialisation), and a frame pasted with such
+  a pose smears the structures it crosses.
 
 A sample at exactly the frame time is used as it is.
 """
@@ -33,12 +38,15 @@ class FramePoses:
         (N,) bool.
     missing, gap : int
         Frames skipped for a missing pose / too long a gap between samples.
+    settling : int
+        Frames skipped because they fall less than ``settle_s`` after the pose was (re)gained.
     """
 
     T: np.ndarray
     ok: np.ndarray
     missing: int
     gap: int
+    settling: int = 0
 
 
 def poses_at(
@@ -49,6 +57,7 @@ def poses_at(
     pose_valid: np.ndarray,
     *,
     max_gap_s: float = 0.1,
+    settle_s: float = 0.0,
 ) -> FramePoses:
     """Interpolate the pose stream at every frame's acquisition time.
 
@@ -66,6 +75,9 @@ def poses_at(
         (M,) bool.
     max_gap_s : float
         Longest allowed time between the two bracketing samples, seconds.
+    settle_s : float
+        Skip frames less than this after the first valid sample following a missing pose, seconds (0:
+        none).
     """
     ft = np.asarray(frame_times_ns, np.int64) - int(round(lag_s * 1e9))
     pt = np.asarray(pose_times_ns, np.int64)
@@ -85,8 +97,18 @@ def poses_at(
     dt = (pt[i1c] - pt[i0c]).astype(np.float64) * 1e-9
     gap_bad = have & (dt > max_gap_s)
     use = have & ~gap_bad
+    settling = np.zeros(n, bool)
+    if settle_s > 0 and np.any(use):
+        # time each sample's run of valid poses began (the first valid sample after an invalid one)
+        start = valid & np.r_[False, ~valid[:-1]]
+        began = np.where(start, pt, np.iinfo(np.int64).min)
+        began = np.maximum.accumulate(began)
+        b = began[i0c]
+        lost_before = b > np.iinfo(np.int64).min
+        settling = use & lost_before & (ft - np.where(lost_before, b, 0) < int(round(settle_s * 1e9)))
+        use &= ~settling
     s = np.where(dt > 0, (ft - pt[i0c]).astype(np.float64) * 1e-9 / np.where(dt > 0, dt, 1.0), 0.0)
     if np.any(use):
         T[use] = interpolate_pose(pose_T[i0c[use]], pose_T[i1c[use]], s[use])
     ok[use] = True
-    return FramePoses(T, ok, int(n - have.sum()), int(gap_bad.sum()))
+    return FramePoses(T, ok, int(n - have.sum()), int(gap_bad.sum()), int(settling.sum()))

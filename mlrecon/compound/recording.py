@@ -109,8 +109,11 @@ class RecordingResult:
     calibration_channel: str
 
 
-def image_to_camera(rec: RecordingInput, max_gap_s: float) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """(N, 4, 4) T_C_I of every frame, (N,) ok, and the missing / gap skip counts."""
+def image_to_camera(
+    rec: RecordingInput, max_gap_s: float, settle_s: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """(N, 4, 4) T_C_I of every frame, (N,) ok, and the missing / gap skip counts (frames skipped while the
+    pose settles, :func:`~mlrecon.compound.frame_poses.poses_at`, are counted as gap)."""
     fp = poses_at(
         rec.frame_times_ns,
         rec.calibration.lag_s,
@@ -118,9 +121,10 @@ def image_to_camera(rec: RecordingInput, max_gap_s: float) -> tuple[np.ndarray, 
         rec.pose_T,
         rec.pose_valid,
         max_gap_s=max_gap_s,
+        settle_s=settle_s,
     )
     T = np.einsum("nij,jk->nik", fp.T, np.asarray(rec.calibration.image_to_probe, float))
-    return T, fp.ok, fp.missing, fp.gap
+    return T, fp.ok, fp.missing, fp.gap + fp.settling
 
 
 def reconstruct_recording(
@@ -129,13 +133,14 @@ def reconstruct_recording(
     *,
     spacing_m: float = 0.0005,
     max_gap_s: float = 0.1,
+    settle_s: float = 0.0,
     max_extent_m: float = 1.0,
     backend: str = "numpy",
     grid: Grid | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> RecordingResult:
     """Compound a recording's frames in the camera frame (see module docstring)."""
-    T, ok, missing, gap = image_to_camera(rec, max_gap_s)
+    T, ok, missing, gap = image_to_camera(rec, max_gap_s, settle_s)
     if not np.any(ok):
         raise UserError(
             f"none of the {len(ok)} frames has a usable pose on {rec.pose_channel} "

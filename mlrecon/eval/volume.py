@@ -41,6 +41,7 @@ from mlrecon.runtime.messages import Volume
 STRUCTURES = {2: "lesion", 3: "vessel"}
 TISSUE = 1
 _CONN = np.ones((3, 3, 3), bool)
+_PAD = 8  # box margin around a structure, voxels: more than segment_component's margin_vox (6)
 
 
 def voxel_to_world(vol: Volume) -> np.ndarray:
@@ -222,6 +223,24 @@ def resample_volume(src: Volume, target: Volume, T_target_src: np.ndarray | None
     return out
 
 
+def _components(
+    truth_labels: np.ndarray, cls: int, pad: int
+) -> list[tuple[int, tuple[slice, ...], np.ndarray]]:
+    """Connected components of class ``cls``: (component id, bounding box grown by ``pad`` voxels, the
+    component's mask inside that box). All per-structure work runs in the box (same result, far faster)."""
+    tl, _ = ndimage.label(truth_labels == cls, structure=_CONN)
+    out = []
+    for comp, box in enumerate(ndimage.find_objects(tl), start=1):
+        if box is None:
+            continue
+        sl = tuple(
+            slice(max(0, b.start - pad), min(n, b.stop + pad))
+            for b, n in zip(box, truth_labels.shape, strict=True)
+        )
+        out.append((comp, sl, tl[sl] == comp))
+    return out
+
+
 def masked_smooth(
     values: np.ndarray, covered: np.ndarray, sigma_vox: float, where: np.ndarray | None = None
 ) -> np.ndarray:
@@ -279,8 +298,11 @@ class _Prepared:
         # shadow behind a lesion and let the segmentation leak into it.
         self.level = float(np.median(self.smooth[self.tissue])) if self.tissue.any() else None
 
-    def segment(self, t: np.ndarray) -> np.ndarray:
-        return segment_component(self.smooth, t, self.tissue, self.covered, tissue_level=self.level)
+    def segment(self, t: np.ndarray, sl: tuple[slice, ...]) -> np.ndarray:
+        """Segmentation of truth component ``t`` given inside the box ``sl`` (same shape as ``t``)."""
+        return segment_component(
+            self.smooth[sl], t, self.tissue[sl], self.covered[sl], tissue_level=self.level
+        )
 
 
 def evaluate(
@@ -319,15 +341,13 @@ def evaluate(
     for cls, name in STRUCTURES.items():
         # Components of the whole structure; only those the sweep covers (almost) entirely are evaluated,
         # a structure cut by the edge of the scanned region has no reconstructable boundary there.
-        tl, nt = ndimage.label(truth_labels == cls, structure=_CONN)
-        for comp in range(1, nt + 1):
-            whole = tl == comp
-            t = whole & covered
+        for comp, sl, whole in _components(truth_labels, cls, _PAD):
+            t = whole & covered[sl]
             need = min_covered if cls != 3 else 0.0  # vessels: the covered part
             if t.sum() < min_voxels or t.sum() < need * whole.sum():
                 continue
-            p = est.segment(t)
-            target = t if ref is None else ref.segment(t)
+            p = est.segment(t, sl)
+            target = t if ref is None else ref.segment(t, sl)
             if not target.any():
                 continue
             out.append(compare_masks(name, comp, p, target, spacing_mm))
@@ -385,20 +405,108 @@ def evaluate_label_volumes(
     for cls, name in STRUCTURES.items():
         if cls not in masks or (reference is not None and cls not in reference):
             continue
-        tl, nt = ndimage.label(truth_labels == cls, structure=_CONN)
-        for comp in range(1, nt + 1):
-            whole = tl == comp
-            t = whole & both
+        for comp, sl, whole in _components(truth_labels, cls, margin_vox + 2):
+            t = whole & both[sl]
             need = min_covered if cls != 3 else 0.0
             if t.sum() < min_voxels or t.sum() < need * whole.sum():
                 continue
-            near = ndimage.binary_dilation(t, structure=_CONN, iterations=margin_vox) & both
-            est = _best_component(masks[cls] & near, t)
-            target = t if reference is None else _best_component(reference[cls] & near, t)
+            near = ndimage.binary_dilation(t, structure=_CONN, iterations=margin_vox) & both[sl]
+            est = _best_component(masks[cls][sl] & near, t)
+            target = t if reference is None else _best_component(reference[cls][sl] & near, t)
             if not target.any():
                 continue
             out.append(compare_masks(name, comp, est, target, spacing_mm))
     return out
+
+
+def register_rigid(
+    moving: Volume,
+    fixed: Volume,
+    *,
+    moving_coverage: np.ndarray | None = None,
+    fixed_coverage: np.ndarray | None = None,
+    sigma_vox: float = 1.5,
+    n_samples: int = 20000,
+    seed: int = 0,
+) -> np.ndarray:
+    """Rigid registration of ``moving`` onto ``fixed`` (the "after registration" of the paper's protocol).
+
+    Maximises the normalised cross-correlation of the two volumes, each smoothed over its covered voxels
+    (:func:`masked_smooth`), at ``n_samples`` random covered voxels of ``fixed`` (those at least 2 voxels
+    inside its coverage), ``moving`` sampled trilinearly where its coverage is; 6 parameters (rotation
+    vector about the samples' centroid, translation), Powell's method from the identity.
+
+    Parameters
+    ----------
+    moving, fixed : Volume
+        Volumes in one frame (e.g. both in the camera frame), any grids.
+    moving_coverage, fixed_coverage : ndarray, optional
+        (Z, Y, X) hit counts; voxels with a non-zero value count as covered anyway.
+    sigma_vox : float
+        Smoothing before matching, voxels of each volume.
+    n_samples : int
+        Voxels of ``fixed`` the similarity is computed on.
+    seed : int
+        Seeds the sample.
+
+    Returns
+    -------
+    ndarray
+        (4, 4) ``T_fixed_moving``: maps points of ``moving``'s frame to where they belong in ``fixed``'s
+        (identity if there is not enough overlap to register).
+    """
+    from scipy import optimize
+
+    from mlrecon.geometry.transforms import make_T, so3_exp
+
+    def prep(v: Volume, cov: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        c = np.asarray(v.data) > 0
+        if cov is not None:
+            c |= np.asarray(cov) > 0
+        return masked_smooth(np.asarray(v.data), c, sigma_vox), c
+
+    sf, cf = prep(fixed, fixed_coverage)
+    sm, cm = prep(moving, moving_coverage)
+    # NaN outside the moving volume's coverage: a trilinear sample touching it is left out.
+    smn = np.where(cm, sm, np.nan).astype(np.float32)
+    del sm
+    inner = ndimage.binary_erosion(cf, structure=_CONN, iterations=2)
+    idx = np.flatnonzero(inner)
+    if idx.size < 1000:
+        return np.eye(4)
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(idx, size=min(n_samples, idx.size), replace=False)
+    z, y, x = np.unravel_index(idx, sf.shape)
+    vf = sf[z, y, x]
+    pf = (voxel_to_world(fixed) @ np.stack([x, y, z, np.ones_like(x)]).astype(float))[:3]  # (3, n)
+    centre = pf.mean(axis=1, keepdims=True)
+    to_moving = np.linalg.inv(voxel_to_world(moving))
+
+    def T_fixed_moving(q: np.ndarray) -> np.ndarray:
+        # q: rotation vector (0.01 rad units) about the centroid, translation (mm)
+        R = so3_exp(np.asarray(q[:3], float) * 0.01)
+        t = np.asarray(q[3:], float) * 1e-3
+        return make_T(R, (centre[:, 0] - R @ centre[:, 0]) + t)
+
+    def cost(q: np.ndarray) -> float:
+        T_mf = np.linalg.inv(T_fixed_moving(q))  # fixed-frame sample -> moving frame
+        pm = to_moving @ (T_mf @ np.vstack([pf, np.ones((1, pf.shape[1]))]))
+        coords = pm[2::-1]  # (z, y, x) voxel coordinates
+        vm = ndimage.map_coordinates(smn, coords, order=1, cval=np.nan)
+        w = np.isfinite(vm)
+        if w.sum() < 0.2 * vf.size:
+            return 1.0
+        vm = vm[w]
+        a, b = vf[w] - vf[w].mean(), vm - vm.mean()
+        den = float(np.sqrt(np.sum(a * a) * np.sum(b * b)))
+        return 1.0 - float(np.sum(a * b)) / den if den > 0 else 1.0
+
+    res = optimize.minimize(
+        cost, np.zeros(6), method="Powell", options={"xtol": 1e-2, "ftol": 1e-6, "maxfev": 800}
+    )
+    if not np.isfinite(res.fun) or res.fun >= cost(np.zeros(6)):
+        return np.eye(4)
+    return T_fixed_moving(res.x)
 
 
 def labels_path_for(recording: str | Path) -> Path:

@@ -28,7 +28,8 @@ class CompoundVolume(Stage):
     """Compound B-mode frames into a volume in the pose's frame (the camera): bin filling or trilinear splat.
 
     Each frame's pose is the pose stream interpolated on SE(3) at ``log_time - lag_s`` (lag from the
-    calibration); frames without a usable pose are skipped and counted. With ``bounds_m`` the grid is fixed
+    calibration); frames without a usable pose, or within ``settle_s`` of the tracker regaining it after a
+    missing pose, are skipped and counted. With ``bounds_m`` the grid is fixed
     and the volume grows frame by frame: a snapshot goes out every ``1 / snapshot_hz`` seconds of message
     time (``live_margin_m`` instead fixes the grid around the first frame, grown by the margin). Without
     it, frames are kept and compounded at the end of the stream into the grid enclosing them.
@@ -49,6 +50,12 @@ class CompoundVolume(Stage):
         "compounding": Param(str, "mean", "compounding mode", choices=("latest", "mean", "maximum")),
         "hole_filling": Param(str, "gradient", "hole filling at the end", choices=tuple(_FILLS)),
         "max_gap_s": Param(float, 0.1, "skip frames whose neighbouring poses are further apart, s", min=0.0),
+        "settle_s": Param(
+            float,
+            0.2,
+            "skip frames this soon after the pose was regained (after a missing pose), s",
+            min=0.0,
+        ),
         "snapshot_hz": Param(
             float, 0.0, "snapshot rate with bounds_m, Hz of message time (0: none)", min=0.0
         ),
@@ -94,6 +101,7 @@ class CompoundVolume(Stage):
         self.rec: Reconstructor | None = None
         self.skipped_missing = 0
         self.skipped_gap = 0
+        self.skipped_settling = 0
         self.used = 0
         self.last_snapshot_ns: int | None = None
         self.last_t = 0
@@ -133,9 +141,11 @@ class CompoundVolume(Stage):
             np.array(self.pose_T).reshape(-1, 4, 4),
             np.array(self.pose_ok, bool),
             max_gap_s=self.config["max_gap_s"],
+            settle_s=self.config["settle_s"],
         )
         self.skipped_missing += fp.missing
         self.skipped_gap += fp.gap
+        self.skipped_settling += fp.settling
         T_P_I = np.asarray(self.calibration.image_to_probe, float)
         for (t, img), T, ok in zip(ready, fp.T, fp.ok, strict=True):
             if ok:
@@ -206,7 +216,7 @@ class CompoundVolume(Stage):
             for i in range(0, len(self.posed), 16):
                 chunk = self.posed[i : i + 16]
                 self.rec.add_frames(np.stack([c[1] for c in chunk]), np.stack([c[2] for c in chunk]))
-        skipped = self.skipped_missing + self.skipped_gap
+        skipped = self.skipped_missing + self.skipped_gap + self.skipped_settling
         if self.rec is None:
             raise StageConfigError(
                 f"stage {self.name!r}: no frame had a usable pose ({skipped} skipped); no volume"
@@ -214,7 +224,8 @@ class CompoundVolume(Stage):
         if skipped:
             self.context.log(
                 f"{self.name}: {skipped} frames skipped ({self.skipped_missing} without a pose, "
-                f"{self.skipped_gap} across a pose gap), {self.used} compounded"
+                f"{self.skipped_gap} across a pose gap, {self.skipped_settling} while the pose settled "
+                f"after being (re)gained), {self.used} compounded"
             )
         try:
             values, _ = self.rec.finish()
