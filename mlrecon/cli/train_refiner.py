@@ -34,10 +34,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=d.batch, help=f"batch size (default {d.batch})")
     p.add_argument("--lr", type=float, default=d.lr, help=f"AdamW learning rate (default {d.lr})")
     p.add_argument(
+        "--noise-model",
+        choices=("hand", "fitted"),
+        default=d.noise_model,
+        help="error model of the training inputs: hand-set, or fitted to our tracker "
+        f"(mlrecon/models/tracker_error_fit.json) (default {d.noise_model})",
+    )
+    p.add_argument(
         "--spike-rate",
         type=float,
         default=d.spike_rate_hz,
-        help=f"spikes per second in the training inputs (default {d.spike_rate_hz})",
+        help=f"spikes per second in the training inputs (default {d.spike_rate_hz}; "
+        f"-1: {d.spike_boost:g} times the noise model's own rate)",
     )
     p.add_argument(
         "--channels", type=int, default=d.channels1, help=f"feature channels (default {d.channels1})"
@@ -62,8 +70,8 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"--{name} must be a positive integer, got {getattr(args, name)}")
     if not args.lr > 0:
         raise UserError(f"--lr must be positive, got {args.lr}")
-    if not args.spike_rate >= 0:
-        raise UserError(f"--spike-rate must be zero or positive, got {args.spike_rate}")
+    if not (args.spike_rate >= 0 or args.spike_rate == -1):
+        raise UserError(f"--spike-rate must be zero or positive (or -1), got {args.spike_rate}")
     out: Path = args.out
     if out.suffix != ".onnx":
         raise UserError(f"--out {out}: expected a file name ending in .onnx")
@@ -76,7 +84,8 @@ def run(args: argparse.Namespace) -> int:
         window=args.window,
         batch=args.batch,
         lr=args.lr,
-        spike_rate_hz=args.spike_rate,
+        noise_model=args.noise_model,
+        spike_rate_hz=None if args.spike_rate == -1 else args.spike_rate,
         channels1=args.channels,
         channels2=args.channels,
     )

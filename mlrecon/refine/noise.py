@@ -130,11 +130,19 @@ def fitted_error_model(path: Path = FIT_FILE) -> TrackerErrorModel:
     return TrackerErrorModel.from_dict(json.loads(path.read_text())["model"])
 
 
-def _ar1(n: int, phi: float, sigma: float | np.ndarray, rng: np.random.Generator, dims: int) -> np.ndarray:
-    """AR(1) process (n, dims) with stationary std ``sigma`` (scalar or (dims,)) and coefficient ``phi``."""
-    e = rng.normal(0.0, 1.0, (n, dims)) * np.sqrt(1 - phi**2)
-    e[0] = rng.normal(0.0, 1.0, dims)
-    return np.asarray(lfilter([1.0], [1.0, -phi], e, axis=0)) * np.asarray(sigma, float)
+def _ar1(n: int, phi: float, sigma: float, rng: np.random.Generator, dims: int) -> np.ndarray:
+    """AR(1) process (n, dims) with stationary std ``sigma`` and coefficient ``phi``."""
+    e = rng.normal(0.0, sigma * np.sqrt(1 - phi**2), (n, dims))
+    e[0] = rng.normal(0.0, sigma, dims)
+    return np.asarray(lfilter([1.0], [1.0, -phi], e, axis=0))
+
+
+def _ar1_axes(n: int, phi: float, sigma: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """AR(1) process (n, 3) with stationary std ``sigma`` (3,) per axis (one scalar draw where all are
+    equal, as the hand-set model always drew, so that its random stream is unchanged)."""
+    if np.all(sigma == sigma[0]):
+        return _ar1(n, phi, float(sigma[0]), rng, 3)
+    return _ar1(n, phi, 1.0, rng, 3) * sigma
 
 
 def _spike_profile(n: int, rng: np.random.Generator, rate_per_frame: float, frames: tuple[int, int]) -> list:
@@ -182,11 +190,16 @@ def sample_errors(
     """
     m = model or TrackerErrorModel()
     sc = lambda: rng.uniform(1 - m.spread, 1 + m.spread)  # noqa: E731
-    dp = _ar1(n, rng.uniform(*m.jitter_ar), np.array(m.jitter_m) * sc(), rng, 3)
-    dw = _ar1(n, rng.uniform(*m.jitter_ar_rot), np.array(m.jitter_rot_rad) * sc(), rng, 3)
+    # The order of the draws is the hand-set model's since its first training run (the shipped weights
+    # are reproducible from the seed); the rotation jitter has its own AR draw only where its range differs.
+    axis_scale = np.array(m.jitter_m) * sc()
+    phi = rng.uniform(*m.jitter_ar)
+    phi_rot = phi if tuple(m.jitter_ar_rot) == tuple(m.jitter_ar) else rng.uniform(*m.jitter_ar_rot)
+    dp = _ar1(n, phi, 1.0, rng, 3) * axis_scale
+    dw = _ar1_axes(n, phi_rot, np.array(m.jitter_rot_rad) * sc(), rng)
     phi_b = float(np.exp(-dt / rng.uniform(*m.bias_tau_s)))
-    dp += _ar1(n, phi_b, np.array(m.bias_m) * sc(), rng, 3)
-    dw += _ar1(n, phi_b, np.array(m.bias_rot_rad) * sc(), rng, 3)
+    dp += _ar1(n, phi_b, 1.0, rng, 3) * np.array(m.bias_m) * sc()
+    dw += _ar1_axes(n, phi_b, np.array(m.bias_rot_rad) * sc(), rng)
     dp += np.array(m.offset_m)
     dw += np.array(m.offset_rot_rad)
     for start, w in _spike_profile(n, rng, m.spike_rate_hz * sc() * dt, m.spike_frames):

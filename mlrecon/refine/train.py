@@ -26,6 +26,7 @@ from mlrecon.refine.noise import TrackerErrorModel, fitted_error_model
 ONNX_INPUT = "poses_normalised"
 ONNX_OUTPUTS = ("stage1", "stage2")
 OPSET = 17
+NOISE_MODELS = ("hand", "fitted")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,9 +51,15 @@ class TrainConfig:
         AdamW weight decay.
     channels1, channels2, kernel : int
         Network size (see :class:`mlrecon.refine.network.RefinerConfig`).
-    spike_rate_hz : float
-        Spike rate of the training error model, per second: 2.5 times the tracker model's 0.12, an
-        augmentation that gives the network more spikes to learn to reject (the benchmark keeps 0.12).
+    noise_model : {"hand", "fitted"}
+        Error model of the training inputs: the hand-set :class:`TrackerErrorModel` () (the shipped
+        weights) or the model fitted to our tracker (:func:`mlrecon.refine.noise.fitted_error_model`).
+    spike_rate_hz : float or None
+        Spike rate of the training inputs, per second; None: ``spike_boost`` times the noise model's own
+        rate. The default 0.3 is 2.5 times the hand-set model's 0.12 (the benchmark keeps the model's rate).
+    spike_boost : float
+        Augmentation factor where ``spike_rate_hz`` is None: more spikes than the tracker shows give the
+        network more to learn to reject.
     """
 
     seed: int = 0
@@ -65,15 +72,20 @@ class TrainConfig:
     channels1: int = 48
     channels2: int = 48
     kernel: int = 3
-    spike_rate_hz: float = 0.3
+    noise_model: str = "hand"
+    spike_rate_hz: float | None = 0.3
+    spike_boost: float = 2.5
 
     def network(self) -> RefinerConfig:
         return RefinerConfig(self.channels1, self.channels2, self.kernel)
 
     def error_model(self) -> TrackerErrorModel:
-        """The error model of the training inputs: the model fitted to our tracker
-        (:func:`mlrecon.refine.noise.fitted_error_model`) with this config's spike rate."""
-        return dataclasses.replace(fitted_error_model(), spike_rate_hz=self.spike_rate_hz)
+        """The error model of the training inputs: :attr:`noise_model` with this config's spike rate."""
+        if self.noise_model not in NOISE_MODELS:
+            raise ValueError(f"noise_model {self.noise_model!r}: expected one of {', '.join(NOISE_MODELS)}")
+        base = fitted_error_model() if self.noise_model == "fitted" else TrackerErrorModel()
+        rate = self.spike_boost * base.spike_rate_hz if self.spike_rate_hz is None else self.spike_rate_hz
+        return dataclasses.replace(base, spike_rate_hz=rate)
 
 
 def _deterministic(seed: int) -> None:
