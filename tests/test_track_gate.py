@@ -30,7 +30,9 @@ def _scripted(st: ICGTrackStage, T0: np.ndarray, steps: list[np.ndarray]) -> lis
     for i, step in enumerate(steps):
         target = tr.T @ step  # type: ignore[operator]
 
-        def fake(color: np.ndarray, depth: np.ndarray, target: np.ndarray = target) -> TrackResult:
+        def fake(
+            color: np.ndarray, depth: np.ndarray, dt: float = 1 / 30, target: np.ndarray = target
+        ) -> TrackResult:
             tr.T = target
             return TrackResult(target, True, 1.0, 0.0, 100, 0)
 

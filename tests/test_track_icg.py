@@ -7,11 +7,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
-from mlrecon.geometry.transforms import rotation_angle, se3_exp
+from mlrecon.geometry.transforms import make_T, rotation_angle, se3_exp, so3_exp
 from mlrecon.render.mesh import make_box, make_linear_probe
-from mlrecon.track.icg import ICGConfig, ICGTracker, contour_posterior, depth_system, projection_jacobian
-from mlrecon.track.testscene import TestScene
+from mlrecon.track.icg import (
+    ICGConfig,
+    ICGTracker,
+    centred_deviation,
+    centred_step,
+    contour_posterior,
+    depth_system,
+    projection_jacobian,
+)
+from mlrecon.track.testscene import Frame, TestScene
 from mlrecon.track.view_model import cached_view_model, view_model_key
 
 
@@ -121,3 +130,104 @@ def test_lost_when_probe_vanishes(probe_vm) -> None:  # type: ignore[no-untyped-
     r2 = tr.track(g.color, g.depth)
     if r2.valid:
         assert np.linalg.norm(r2.T[:3, 3] - g.T_C_P[:3, 3]) < 0.01
+
+
+def test_centred_twist_is_the_adjoint() -> None:
+    rng = np.random.default_rng(3)
+    T = se3_exp(rng.normal(0, [0.1, 0.1, 0.1, 1.0, 1.0, 1.0])) @ se3_exp(np.array([0, 0, 0.5, 0, 0, 0]))
+    c = np.array([0.004, -0.003, -0.06])
+    d = rng.normal(0, [0.002, 0.002, 0.002, 0.05, 0.05, 0.05])
+    Tc, Tci = np.eye(4), np.eye(4)
+    Tc[:3, 3], Tci[:3, 3] = c, -c
+    assert centred_step(T, d, c) == pytest.approx(T @ Tc @ se3_exp(d) @ Tci, abs=1e-12)
+    # a pure rotation about the centre leaves the centre in place; the deviation gives back the twist
+    rot = np.array([0, 0, 0, 0.0, 0.0, 0.3])
+    T2 = centred_step(T, rot, c)
+    assert T2[:3, :3] @ c + T2[:3, 3] == pytest.approx(T[:3, :3] @ c + T[:3, 3], abs=1e-12)
+    assert centred_deviation(T2, T, c) == pytest.approx(rot, abs=1e-12)
+    shift = np.array([0.01, -0.02, 0.005, 0, 0, 0])
+    assert centred_deviation(centred_step(T, shift, c), T, c) == pytest.approx(shift, abs=1e-12)
+
+
+def _cover(f: Frame, K: np.ndarray, fraction: float, start: float = 0.0, rim: int = 4) -> tuple[Frame, float]:
+    """The frame with a band of the probe's pixels across its axis (and a 4-pixel rim) hidden behind a
+    skin-coloured occluder 2 cm in front of the probe (a hand): ``fraction`` of the pixels, beginning
+    ``start`` (a fraction of the pixels) from the handle's end; and the probe's visible fraction."""
+    vv, uu = np.nonzero(f.mask)
+    o = f.T_C_P[:3, 3]
+    a = o - 0.1 * f.T_C_P[:3, 2]  # towards the handle
+
+    def px(p: np.ndarray) -> np.ndarray:
+        return np.array([K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2]])
+
+    axis = (px(a) - px(o)) / np.linalg.norm(px(a) - px(o))
+    s = (uu - px(o)[0]) * axis[0] + (vv - px(o)[1]) * axis[1]
+    hide = np.zeros_like(f.mask)
+    top = (s >= np.quantile(s, max(1.0 - fraction - start, 0.0))) & (s <= np.quantile(s, 1.0 - start))
+    hide[vv[top], uu[top]] = True
+    hide = ndimage.binary_dilation(hide, iterations=rim) & ndimage.binary_dilation(f.mask, iterations=rim)
+    z = float(np.median(f.depth[f.mask]))
+    color, depth = f.color.copy(), f.depth.copy()
+    color[hide] = (214, 160, 128)
+    depth[hide] = np.minimum(np.where(f.mask[hide], f.depth[hide], z), z) - 0.02
+    return Frame(color, depth, f.mask & ~hide, f.T_C_P), float((f.mask & ~hide).sum() / f.mask.sum())
+
+
+def test_a_probe_three_quarters_hidden_stays_tracked(probe_vm) -> None:  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(4)
+    sc = TestScene(hand=False)  # the occluder below is the hand
+    frames, vis = [], []
+    for T in sc.sweep(12, rng, length_m=0.012):
+        f, v = _cover(sc.render(T, rng), sc.K, 0.75, rim=1)
+        frames.append(f)
+        vis.append(v)
+    assert max(vis) < 0.26  # three quarters of the probe hidden
+    cfg = ICGConfig(motion_filter=True, min_support_fraction=0.08, occlusion_m=0.01)
+    tr = ICGTracker(probe_vm, sc.K, cfg)
+    tr.reset(frames[0].T_C_P, frames[0].color)
+    for f in frames[1:]:
+        r = tr.track(f.color, f.depth)
+        # valid although most points are hidden (judged over all points, the support would be under 25 %)
+        assert r.valid and r.occluded_fraction > 0.6
+        assert np.linalg.norm(r.T[:3, 3] - f.T_C_P[:3, 3]) < 1.5e-3
+        assert np.degrees(rotation_angle(r.T[:3, :3].T @ f.T_C_P[:3, :3])) < 1.5
+
+
+def test_a_probe_covered_completely_is_lost(probe_vm) -> None:  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(5)
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.0), rng)
+    tr = ICGTracker(probe_vm, sc.K, ICGConfig(min_support_fraction=0.08))
+    tr.reset(f.T_C_P, f.color)
+    assert tr.track(f.color, f.depth).valid
+    covered = sc.render(sc.probe_pose_W(0.0, 0.0), rng, occluder=True)  # a sheet between camera and probe
+    r = tr.track(covered.color, covered.depth)
+    assert not r.valid and not tr.tracking
+    # 97 % hidden: too little left to vouch for the pose
+    tr.reset(f.T_C_P, f.color)
+    g, vis = _cover(f, sc.K, 0.97, rim=1)
+    assert vis < 0.05
+    assert not tr.track(g.color, g.depth).valid
+
+
+def test_motion_filter_follows_a_twist_about_the_axis(probe_vm) -> None:  # type: ignore[no-untyped-def]
+    """A probe turning about its long axis at 60 deg/s with three quarters of it hidden: the filter learns
+    the turn rate and the pose stays within 1.5 degrees."""
+    rng = np.random.default_rng(6)
+    sc = TestScene(hand=False)
+    base = sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.15, 0.0]))
+    turn = [make_T(so3_exp(np.array([0.0, 0.0, np.radians(2.0 * k)])), np.zeros(3)) for k in range(16)]
+    frames = [_cover(sc.render(base @ R, rng), sc.K, 0.75, rim=1)[0] for R in turn]
+    tr = ICGTracker(
+        probe_vm, sc.K, ICGConfig(motion_filter=True, min_support_fraction=0.08, occlusion_m=0.01)
+    )
+    tr.reset(frames[0].T_C_P, frames[0].color)
+    for f in frames[1:]:
+        r = tr.track(f.color, f.depth, dt=1.0 / 30.0)
+        assert r.valid
+        assert np.degrees(rotation_angle(r.T[:3, :3].T @ f.T_C_P[:3, :3])) < 1.5
+    # the velocity is a twist in model axes: 60 deg/s about z
+    assert np.degrees(tr.velocity[5]) == pytest.approx(60.0, abs=8.0)
+    assert np.degrees(np.linalg.norm(tr.velocity[3:5])) < 8.0
+    tr.forget_motion()
+    assert not np.any(tr.velocity)

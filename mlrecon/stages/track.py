@@ -196,7 +196,32 @@ class ICGTrackStage(TrackerStage):
             float, 0.01, "measurement this far in front of the model = occluder, m", min=0.0
         ),
         "min_valid_fraction": Param(
-            float, 0.3, "fraction of model points with depth support to stay valid", min=0.0, max=1.0
+            float,
+            0.3,
+            "fraction of the checkable model points (a measurement under them, no occluder in front) with "
+            "depth support to stay valid",
+            min=0.0,
+            max=1.0,
+        ),
+        "min_support_fraction": Param(
+            float,
+            0.08,
+            "fraction of all model points of the view with depth support to stay valid (a probe covered "
+            "completely, or out of view, is lost)",
+            min=0.0,
+            max=1.0,
+        ),
+        "motion_filter": Param(
+            bool, True, "constant-velocity Kalman filter: the predicted pose is a prior of each frame"
+        ),
+        "accel_sigma_rot_dps2": Param(
+            float, 1000.0, "motion filter: angular acceleration std of the hand, deg/s^2", min=1e-3
+        ),
+        "accel_sigma_trans": Param(
+            float, 1.0, "motion filter: linear acceleration std of the hand, m/s^2", min=1e-6
+        ),
+        "data_information_scale": Param(
+            float, 1.0, "motion filter: factor on the data's Gauss-Newton information", min=1e-6
         ),
         "max_rotation_speed_dps": Param(
             float,
@@ -221,6 +246,11 @@ class ICGTrackStage(TrackerStage):
             depth_sigma_m=float(self.pv["depth_sigma_m"]),
             occlusion_m=float(self.pv["occlusion_m"]),
             min_valid_fraction=float(self.pv["min_valid_fraction"]),
+            min_support_fraction=float(self.pv["min_support_fraction"]),
+            motion_filter=bool(self.pv["motion_filter"]),
+            accel_sigma_rot=float(np.radians(self.pv["accel_sigma_rot_dps2"])),
+            accel_sigma_trans=float(self.pv["accel_sigma_trans"]),
+            data_information_scale=float(self.pv["data_information_scale"]),
         )
         self.tracker: ICGTracker | None = None
         self.last_tracked_t: int | None = None
@@ -239,7 +269,10 @@ class ICGTrackStage(TrackerStage):
         if not tr.tracking:
             return Pose.missing()
         T_prev = None if tr.T is None else tr.T.copy()
-        res = tr.track(color, depth)
+        dt = 1.0 / 30.0
+        if self.last_tracked_t is not None:
+            dt = min(max((t - self.last_tracked_t) * 1e-9, 1e-3), 0.5)
+        res = tr.track(color, depth, dt)
         if not res.valid:
             return Pose.missing()
         max_speed = float(self.pv["max_rotation_speed_dps"])
@@ -250,6 +283,7 @@ class ICGTrackStage(TrackerStage):
             step = float(rotation_angle(T_prev[:3, :3].T @ res.T[:3, :3]))
             if step > np.radians(max_speed) * dt:
                 tr.T = T_prev
+                tr.forget_motion()
                 self.rejected_steps += 1
                 return Pose.missing()
         self.last_tracked_t = t

@@ -14,10 +14,23 @@ correspondences, and takes ``n_iterations`` damped Gauss-Newton steps on SE(3):
   step functions as in Stoiber's SRT3D), its variance the residual's variance. The residual is the
   projected contour point's offset from that mean, in pixels.
 
-The step is ``delta = -(J^T W J + Lambda)^-1 J^T W r`` with a Tikhonov damping ``Lambda`` on rotation and
-translation; the pose is updated on the left, ``T <- exp(delta) T``. Colour histograms are updated after
-every frame with a learning rate. The tracker reports the track as lost (``valid`` false) when too few
-surface points find a non-occluded depth correspondence near the final pose.
+The step is taken in a twist ``d`` about the model's bounding-box centre, in model axes (so a rotation of
+the probe about its own axis is one coordinate, not a rotation about the camera's origin with a 0.6 m lever
+arm): ``d = -(J^T W J + Lambda + P) ^-1 (J^T W r + P e)``, with a Tikhonov damping ``Lambda`` of the step
+and, with the motion filter on, the information ``P`` of the predicted pose and ``e`` the deviation from
+it; ``T <- T Tc exp(d) Tc^-1``.
+
+Motion filter (``motion_filter``): a constant-velocity Kalman filter over the pose and its velocity (both
+as twists about the model centre, model axes). The prediction ``T_prev (+) v dt`` starts the frame and is
+a prior whose information is the inverse of the predicted pose covariance; the data's information is the
+final Gauss-Newton Hessian ``J^T W J`` (scaled by ``data_information_scale``: the points' errors are not
+independent). Directions the data pins down follow the data; a direction it hardly constrains (the
+probe's long axis when a hand hides most of the probe) follows the predicted motion instead of drifting.
+
+Colour histograms are updated after every frame with a learning rate. The tracker reports the track as
+lost (``valid`` false) when too few of the surface points that can be checked (a measurement under them
+and no occluder in front) find a depth correspondence near the final pose, or when too few of all of the
+view's points do (the probe covered completely, or out of view).
 """
 
 from __future__ import annotations
@@ -26,13 +39,21 @@ import dataclasses
 
 import numpy as np
 
-from mlrecon.geometry.transforms import se3_exp, skew
+from mlrecon.geometry.transforms import se3_exp, skew, so3_log
 from mlrecon.track.view_model import ViewModel
 
 
 @dataclasses.dataclass
 class ICGConfig:
-    """Tracker settings (SI units; pixel quantities in pixels)."""
+    """Tracker settings (SI units; pixel quantities in pixels).
+
+    ``tikhonov_rot`` (1/rad^2) and ``tikhonov_trans`` (1/m^2) damp the step about the model centre. The
+    motion filter (off here, on in ``track.icg``): ``accel_sigma_rot`` (rad/s^2) and ``accel_sigma_trans``
+    (m/s^2) are the standard deviation of the acceleration of the constant-velocity model (the velocity
+    changes by about ``accel_sigma * dt`` between frames), ``pose_sigma_*`` (rad, m per frame) an extra
+    random walk of the pose, ``velocity_sigma_*`` (rad/s, m/s) the uncertainty of the
+    velocity after a reset, ``data_information_scale`` the factor on the data's Gauss-Newton information.
+    """
 
     n_passes: int = 4
     n_iterations: int = 2
@@ -44,12 +65,21 @@ class ICGConfig:
     region_weight: float = 0.2
     use_region: bool = True
     occlusion_m: float = 0.004
-    tikhonov_rot: float = 10.0
+    tikhonov_rot: float = 100.0
     tikhonov_trans: float = 1.0e3
+    motion_filter: bool = False
+    accel_sigma_rot: float = 17.5
+    accel_sigma_trans: float = 1.0
+    pose_sigma_rot: float = 0.003
+    pose_sigma_trans: float = 0.0005
+    velocity_sigma_rot: float = 2.0
+    velocity_sigma_trans: float = 0.1
+    data_information_scale: float = 1.0
     hist_bits: int = 4
     hist_learning_rate: float = 0.2
     min_valid_fraction: float = 0.3
     min_valid_points: int = 15
+    min_support_fraction: float = 0.0
     valid_radius_m: float = 0.01
 
 
@@ -262,6 +292,44 @@ def contour_posterior(pf: np.ndarray, scale: float, slope_px: float = 0.5) -> tu
     return mean, var
 
 
+def centred_adjoint(T: np.ndarray, center_m: np.ndarray) -> np.ndarray:
+    """Map a twist about a model point to the equivalent left twist in the camera frame.
+
+    Parameters
+    ----------
+    T : ndarray
+        (4, 4) T_C_M.
+    center_m : ndarray
+        (3,) pivot in the model frame, metres.
+
+    Returns
+    -------
+    ndarray
+        (6, 6) ``A`` with ``exp(A d) T = T Tc exp(d) Tc^-1`` for twists ``d = (rho, omega)`` in model axes
+        about ``center_m`` (``Tc`` the shift by ``center_m``): the adjoint of ``T Tc``.
+    """
+    R = T[:3, :3]
+    c = R @ center_m + T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[:3, 3:] = skew(c) @ R
+    A[3:, 3:] = R
+    return A
+
+
+def centred_deviation(T: np.ndarray, T_ref: np.ndarray, center_m: np.ndarray) -> np.ndarray:
+    """(6,) deviation of pose ``T`` from ``T_ref`` (both (4, 4) T_C_M): the shift of the model point
+    ``center_m`` (metres) and the rotation vector (radians), both in ``T_ref``'s model axes."""
+    Rr = T_ref[:3, :3]
+    dc = Rr.T @ ((T[:3, :3] - Rr) @ center_m + T[:3, 3] - T_ref[:3, 3])
+    return np.concatenate([dc, so3_log(Rr.T @ T[:3, :3])])
+
+
+def centred_step(T: np.ndarray, d: np.ndarray, center_m: np.ndarray) -> np.ndarray:
+    """(4, 4) ``T Tc exp(d) Tc^-1``: pose ``T`` moved by the twist ``d`` (6,) about ``center_m``."""
+    return se3_exp(centred_adjoint(T, center_m) @ d) @ T
+
+
 class ICGTracker:
     """Frame-to-frame tracker of one rigid object in RGB-D frames.
 
@@ -280,14 +348,30 @@ class ICGTracker:
         self.cfg = config or ICGConfig()
         self.hist = ColorHistograms(self.cfg.hist_bits)
         self.T: np.ndarray | None = None
+        self.velocity = np.zeros(6)
+        self.P = self._initial_covariance()
+
+    def _initial_covariance(self) -> np.ndarray:
+        """(12, 12) covariance of the filter state (pose deviation, velocity) after a reset."""
+        c = self.cfg
+        sp = [c.pose_sigma_trans] * 3 + [c.pose_sigma_rot] * 3
+        sv = [c.velocity_sigma_trans] * 3 + [c.velocity_sigma_rot] * 3
+        return np.diag(np.square(sp + sv))
+
+    def forget_motion(self) -> None:
+        """Drop the velocity estimate (after a rejected frame or a gap): the next frame predicts no motion."""
+        self.velocity = np.zeros(6)
+        self.P = self._initial_covariance()
 
     @property
     def tracking(self) -> bool:
         return self.T is not None
 
     def reset(self, T_C_M: np.ndarray, color: np.ndarray | None = None) -> None:
-        """Start tracking from ``T_C_M`` (4, 4); with ``color`` (H, W, 3) the histograms are rebuilt."""
+        """Start tracking from ``T_C_M`` (4, 4), with no motion; with ``color`` (H, W, 3) the histograms
+        are rebuilt."""
         self.T = np.asarray(T_C_M, float).copy()
+        self.forget_motion()
         if color is not None:
             self.hist = ColorHistograms(self.cfg.hist_bits)
             self._update_histograms(color, rate=1.0)
@@ -319,6 +403,8 @@ class ICGTracker:
         return c, e, ok
 
     def _update_histograms(self, color: np.ndarray, rate: float) -> None:
+        """Blend in the colours inside (foreground) and outside (background) the contour lines at the
+        current pose."""
         assert self.T is not None
         _, _, cp, cn = self._view_points(self.T)
         c, e, ok = self._contour_lines(cp, cn)
@@ -355,7 +441,35 @@ class ICGTracker:
             ok[idx[~informative]] = False
         return c, e, mean, var, ok, int(np.sum(ok))
 
-    def track(self, color: np.ndarray, depth: np.ndarray) -> TrackResult:
+    def _predict(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Constant-velocity prediction over ``dt`` seconds: pose (4, 4), its information (6, 6) and the
+        predicted state covariance (12, 12)."""
+        assert self.T is not None
+        c = self.cfg
+        F = np.eye(12)
+        F[:6, 6:] = dt * np.eye(6)
+        q_pose = [c.pose_sigma_trans**2] * 3 + [c.pose_sigma_rot**2] * 3
+        q_vel = [(c.accel_sigma_trans * dt) ** 2] * 3 + [(c.accel_sigma_rot * dt) ** 2] * 3
+        P = F @ self.P @ F.T + np.diag(q_pose + q_vel)
+        T_pred = centred_step(self.T, self.velocity * dt, self.vm.center)
+        return T_pred, np.linalg.inv(P[:6, :6]), P
+
+    def _correct(
+        self, T: np.ndarray, T_pred: np.ndarray, P_pred: np.ndarray, H_data: np.ndarray, dt: float
+    ) -> None:
+        """Kalman update of the velocity and the covariance from the frame's pose ``T`` and the data's
+        information ``H_data`` (6, 6) on the pose."""
+        e = centred_deviation(T, T_pred, self.vm.center)
+        Ppp = P_pred[:6, :6]
+        # the measurement informs the pose only: the velocity follows through its correlation with the pose
+        v = self.velocity + P_pred[6:, :6] @ np.linalg.solve(Ppp, e)
+        info = np.linalg.inv(P_pred)
+        info[:6, :6] += self.cfg.data_information_scale * H_data
+        self.P = np.linalg.inv(info)
+        self.P = 0.5 * (self.P + self.P.T)
+        self.velocity = v
+
+    def track(self, color: np.ndarray, depth: np.ndarray, dt: float = 1.0 / 30.0) -> TrackResult:
         """Track one frame from the current pose.
 
         Parameters
@@ -364,6 +478,8 @@ class ICGTracker:
             (H, W, 3) uint8 RGB.
         depth : ndarray
             (H, W) float32 metres, 0 = no data.
+        dt : float
+            Time since the last tracked frame, seconds (for the motion filter).
 
         Returns
         -------
@@ -373,11 +489,17 @@ class ICGTracker:
         if self.T is None:
             return TrackResult(np.eye(4), False, 0.0, 0.0, 0, 0)
         cfg = self.cfg
-        T = self.T.copy()
         depth = np.asarray(depth)
         use_region = cfg.use_region and self.hist.initialized
         n_d = n_r = 0
         lam = np.diag([cfg.tikhonov_trans] * 3 + [cfg.tikhonov_rot] * 3)
+        c_m = self.vm.center
+        if cfg.motion_filter:
+            T_pred, prior, P_pred = self._predict(dt)
+        else:
+            T_pred, prior, P_pred = self.T.copy(), np.zeros((6, 6)), np.zeros((12, 12))
+        T = T_pred.copy()
+        H_data = np.zeros((6, 6))
         for k in range(cfg.n_passes):
             radius = cfg.depth_radii_m[min(k, len(cfg.depth_radii_m) - 1)]
             scale = cfg.region_scales_px[min(k, len(cfg.region_scales_px) - 1)]
@@ -396,7 +518,7 @@ class ICGTracker:
                 wr = cfg.region_weight / np.maximum(var[rok], cfg.region_sigma_min_px**2)
             for _ in range(cfg.n_iterations):
                 R, t = T[:3, :3], T[:3, 3]
-                H = lam.copy()
+                H = np.zeros((6, 6))
                 g = np.zeros(6)
                 if n_d:
                     p = sp_m @ R.T + t
@@ -415,16 +537,29 @@ class ICGTracker:
                         g += (J * wr[:, None]).T @ r
                 if n_d == 0 and n_r == 0:
                     break
-                delta = -np.linalg.solve(H, g)
-                T = se3_exp(delta) @ T
+                # the camera-frame system in the twist about the model centre (model axes)
+                A = centred_adjoint(T, c_m)
+                H_data = A.T @ H @ A
+                e = centred_deviation(T, T_pred, c_m)
+                d = -np.linalg.solve(H_data + lam + prior, A.T @ g + prior @ e)
+                T = se3_exp(A @ d) @ T
         # quality of the final pose
         sp, sn, _, _ = self._view_points(T)
         _, ok, occ, seen = depth_correspondences(sp, sn, depth, self.K, cfg.valid_radius_m, cfg.occlusion_m)
         n_pts = len(sp)
-        frac = float(np.sum(ok)) / max(n_pts, 1)
+        n_ok = int(np.sum(ok))
+        # support among the points that can be checked: a measurement under them and no occluder in front
+        # (a hand covering 75 % of the probe leaves the other 25 % to judge the pose by)
+        frac = n_ok / max(int(np.sum(seen & ~occ)), 1)
         occ_frac = float(np.sum(occ)) / max(n_pts, 1)
-        valid = frac >= cfg.min_valid_fraction and int(np.sum(ok)) >= cfg.min_valid_points
+        valid = (
+            frac >= cfg.min_valid_fraction
+            and n_ok >= cfg.min_valid_points
+            and n_ok >= cfg.min_support_fraction * n_pts
+        )
         if valid:
+            if cfg.motion_filter:
+                self._correct(T, T_pred, P_pred, H_data, dt)
             self.T = T
             if cfg.use_region:
                 self._update_histograms(color, cfg.hist_learning_rate)
