@@ -106,3 +106,75 @@ def test_twin_decided_by_depth_and_colour_where_the_mask_misses_the_ridge() -> N
     T[:3, 3] += T[2, 3] / sc.K[0, 0] * np.array([1.0, 0.0, 0.0])
     c_true, c_twin, _ = twin_costs(sc.probe, T, T @ flip, f.mask, f.depth, sc.K, f.color)
     assert c_true < c_twin
+
+
+def test_rival_score_leaves_out_near_poses_and_the_twin() -> None:
+    from mlrecon.geometry.transforms import make_T, so3_exp
+    from mlrecon.track.global_search import rival_score
+
+    T = make_T(so3_exp(np.array([0.1, 0.2, 0.3])), np.array([0.0, 0.0, 0.5]))
+    near = T @ make_T(so3_exp(np.radians([0.0, 0.0, 5.0])), np.array([0.003, 0.0, 0.0]))
+    twin = T @ make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
+    turned = T @ make_T(so3_exp(np.radians([0.0, 0.0, 40.0])), np.zeros(3))
+    shifted = T @ make_T(np.eye(3), np.array([0.0, 0.0, 0.03]))
+    assert rival_score(T, [(0.9, T), (0.8, near), (0.85, twin)]) == 0.0
+    assert rival_score(T, [(0.9, T), (0.8, near), (0.7, turned), (0.6, shifted)]) == 0.7
+    assert rival_score(T, [(0.5, shifted)]) == 0.5
+
+
+def _hand_over_the_head(sc: TestScene) -> None:
+    from mlrecon.render.mesh import make_box
+
+    vz = sc.probe.vertices[:, 2]
+    length = float(vz.max() - vz.min())
+    sc.hand = make_box((0.10, 0.06, 0.55 * length), (0.0, 0.0, float(vz.min()) + 0.62 * length))
+
+
+def test_search_with_the_hand_over_half_the_probe(cache: Path) -> None:
+    # only the handle end shows: the view's visible centroid is far from the cloud's, so the translation
+    # needs the shifts along the probe axis, and the hidden points must not count as misses
+    vm = cached_view_model(make_linear_probe(), cache, n_views=500)
+    sc = TestScene()
+    _hand_over_the_head(sc)
+    rng = np.random.default_rng(5)
+    for x, tilt in ((0.0, [0.0, 0.3, 2.5]), (0.02, [0.1, -0.2, 0.0])):
+        f = sc.render(sc.probe_pose_W(x, 0.0, np.array(tilt)), rng)
+        res = global_search(vm, sc.probe, f.mask, f.depth, f.color, sc.K)
+        assert res.T is not None
+        assert np.linalg.norm(res.T[:3, 3] - f.T_C_P[:3, 3]) < 0.005
+        a = np.degrees(rotation_angle(res.T[:3, :3].T @ f.T_C_P[:3, :3]))
+        assert min(a, 180.0 - a) < 15.0  # the ridge is under the hand: the twin is a fair answer
+        old = global_search(
+            vm,
+            sc.probe,
+            f.mask,
+            f.depth,
+            f.color,
+            sc.K,
+            axis_shifts=(),
+            occluded_cost=1.0,
+            occluded_contour=False,
+        )
+        assert old.T is None or np.linalg.norm(old.T[:3, 3] - f.T_C_P[:3, 3]) > 0.02
+
+
+def test_stage_rejects_an_ambiguous_search(cache: Path) -> None:
+    # a small visible part that several poses explain about as well: missing, not a guess
+    from mlrecon.render.mesh import make_box
+
+    p = {k: v.default for k, v in GlobalReinit.params.items()}
+    p["min_score"] = 0.0  # only the margin decides here
+    st = GlobalReinit(p, StageContext("reinit", np.random.default_rng(0), cache_dir=cache))
+    st.setup()
+    sc = TestScene()
+    sc.hand = make_box((0.10, 0.06, 0.11), (0.0, 0.0, -0.085))
+    f = sc.render(sc.probe_pose_W(-0.04, 0.0, np.array([0.2, 0.1, 0.5])), np.random.default_rng(5))
+    st.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
+    st.process("color", 1, Image(f.color, "rgb8"))
+    st.process("depth", 1, Image(f.depth, "32FC1"))
+    st.process("mask", 1, Image(f.mask.astype(np.uint8) * 255, "mono8"))
+    out = list(st.process("divergence", 1, DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True)))
+    res = st.last_result
+    assert res is not None and res.T is not None
+    assert res.score - res.rival_score < p["min_margin"]
+    assert len(out) == 1 and not out[0].payload.valid

@@ -9,7 +9,7 @@ import numpy as np
 
 from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
 from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, register_stage
-from mlrecon.track.global_search import global_search
+from mlrecon.track.global_search import SearchResult, global_search
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
 from mlrecon.track.view_model import cached_view_model
 
@@ -41,6 +41,22 @@ class GlobalReinit(Stage):
         "n_candidates": Param(int, 96, "coarse hypotheses given a quick refinement", min=1),
         "n_refine": Param(int, 3, "hypotheses fully refined and render-scored", min=1),
         "min_score": Param(float, 0.6, "lowest IoU x depth-agreement score accepted", min=0.0, max=1.0),
+        "min_margin": Param(
+            float,
+            0.05,
+            "reject when a rival pose (10 mm / 10 deg away, not the twin) scores within this of the best",
+            min=0.0,
+            max=1.0,
+        ),
+        "axis_shifts": Param(
+            list,
+            [-0.4, -0.2, 0.2, 0.4],
+            "extra translations along the probe axis, fractions of its length (the hand hides one end)",
+        ),
+        "occluded_cost": Param(
+            float, 0.5, "coarse cost of a model point hidden behind the hand (1 = a miss)", min=0.0, max=1.0
+        ),
+        "refine_region": Param(bool, False, "use the colour contour term in the search's refinement"),
         "d_min": Param(float, 0.1, "nearest valid depth, metres", min=0.0),
         "d_max": Param(float, 2.0, "farthest valid depth, metres", min=0.0),
     }
@@ -56,6 +72,7 @@ class GlobalReinit(Stage):
         self.colors = TimeBuffer(16)
         self.depths = TimeBuffer(16)
         self.last_score = float("nan")
+        self.last_result: SearchResult | None = None
 
     def search(self, t: int) -> Pose:
         m, c, d = self.masks.get(t), self.colors.get(t), self.depths.get(t)
@@ -73,9 +90,16 @@ class GlobalReinit(Stage):
             n_refine=int(self.pv["n_refine"]),
             d_min=float(self.pv["d_min"]),
             d_max=float(self.pv["d_max"]),
+            axis_shifts=tuple(float(a) for a in self.pv["axis_shifts"]),
+            occluded_cost=float(self.pv["occluded_cost"]),
+            occluded_contour=True,
+            refine_region=bool(self.pv["refine_region"]),
         )
         self.last_score = res.score
+        self.last_result = res
         if res.T is None or res.score < float(self.pv["min_score"]):
+            return Pose.missing()
+        if res.score - res.rival_score < float(self.pv["min_margin"]):
             return Pose.missing()
         return Pose(res.T)
 

@@ -23,7 +23,7 @@ import dataclasses
 import numpy as np
 from scipy import ndimage
 
-from mlrecon.geometry.transforms import make_T, so3_exp
+from mlrecon.geometry.transforms import make_T, rotation_angle, so3_exp
 from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import render
 from mlrecon.track.divergence import backproject_mask
@@ -38,13 +38,16 @@ OCCLUDED_COST = 1.0
 @dataclasses.dataclass
 class SearchResult:
     """Best pose ``T`` (4, 4) T_C_M (None if nothing fitted), its ``score`` in [0, 1], ``iou``, the depth
-    agreement ``depth_score`` and the number of hypotheses tried."""
+    agreement ``depth_score``, the number of hypotheses tried, and ``rival_score``: the best score of a
+    refined pose that differs from ``T`` (and from its 180-degree twin) by more than 10 mm or 10 degrees
+    (0 if none): a rival within a few hundredths of ``score`` means the frame does not decide the pose."""
 
     T: np.ndarray | None
     score: float
     iou: float
     depth_score: float
     n_hypotheses: int
+    rival_score: float = 0.0
 
 
 def _rot_a_to_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -97,6 +100,7 @@ def coarse_scores(
     trunc_px: float = 20.0,
     occlusion_m: float = 0.004,
     occluded_cost: float = OCCLUDED_COST,
+    occluded_contour: bool = False,
 ) -> np.ndarray:
     """Cost (lower is better) of every hypothesis from its view's sparse points.
 
@@ -116,6 +120,8 @@ def coarse_scores(
         (3, 3).
     occluded_cost : float
         Cost of a surface point hidden behind a nearer measurement by more than ``occlusion_m``.
+    occluded_contour : bool
+        Also cost a contour point so hidden (outside the mask) at most ``occluded_cost``.
 
     Returns
     -------
@@ -125,8 +131,9 @@ def coarse_scores(
     H, W = mask.shape
     sp = vm.surface_points[views]  # (N, S, 3)
     cp = vm.contour_points[views]
-    ps = np.einsum("nij,nsj->nsi", R, sp) + t[:, None, :]
-    pc = np.einsum("nij,nsj->nsi", R, cp) + t[:, None, :]
+    Rt = np.swapaxes(R, 1, 2)
+    ps = np.matmul(sp, Rt) + t[:, None, :]  # (N, S, 3), as einsum("nij,nsj->nsi") but much faster
+    pc = np.matmul(cp, Rt) + t[:, None, :]
 
     def proj(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         z = np.maximum(p[..., 2], 1e-3)
@@ -144,6 +151,11 @@ def coarse_scores(
     err = np.where(occluded, occluded_cost, err)
     uc, vc, insc = proj(pc)
     cerr = np.where(insc, np.minimum(dist_out[vc, uc], trunc_px) / trunc_px, 1.0)
+    if occluded_contour:
+        # a contour point behind a nearer measurement outside the mask (the hand) has no boundary to meet
+        zc = depth[vc, uc]
+        hidden = insc & (zc > 0) & (zc < pc[..., 2] - occlusion_m) & ~mask[vc, uc]
+        cerr = np.where(hidden, np.minimum(cerr, occluded_cost), cerr)
     return np.asarray(err.mean(axis=1) + cerr.mean(axis=1))
 
 
@@ -191,6 +203,24 @@ def render_score(
     return iou * dscore * (0.5 + 0.5 * cscore), iou, dscore
 
 
+def rival_score(
+    T: np.ndarray, tried: list[tuple[float, np.ndarray]], min_m: float = 0.010, min_deg: float = 10.0
+) -> float:
+    """Best score among ``tried`` (score, (4, 4) pose) pairs whose pose differs from ``T`` and from ``T``'s
+    180-degree twin about z by more than ``min_m`` metres or ``min_deg`` degrees (0 if none)."""
+    flip = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
+    out = 0.0
+    for score, X in tried:
+        far = True
+        for ref in (T, T @ flip):
+            dt = float(np.linalg.norm(X[:3, 3] - ref[:3, 3]))
+            da = float(np.degrees(rotation_angle(ref[:3, :3].T @ X[:3, :3])))
+            far &= dt > min_m or da > min_deg
+        if far:
+            out = max(out, score)
+    return out
+
+
 def global_search(
     vm: ViewModel,
     mesh: Mesh,
@@ -207,10 +237,14 @@ def global_search(
     d_max: float = 2.0,
     min_pixels: int = 50,
     view_stride: int = 1,
-    axis_shifts: tuple[float, ...] = (),
+    axis_shifts: tuple[float, ...] = (-0.4, -0.2, 0.2, 0.4),
     axis_turns: int = 4,
     twin_check: bool = True,
-    occluded_cost: float = OCCLUDED_COST,
+    occluded_cost: float = 0.5,
+    refine_region: bool = False,
+    occluded_contour: bool = True,
+    axis_sweep_deg: tuple[float, ...] = (),
+    point_stride: int = 2,
 ) -> SearchResult:
     """Find the object's pose from its segmentation and the depth (see the module docstring).
 
@@ -251,6 +285,19 @@ def global_search(
         Decide between the best pose and its 180-degree twin by :func:`~mlrecon.track.twin.twin_costs`.
     occluded_cost : float
         Coarse cost of a model point hidden behind a nearer measurement (0: unknown, 1: as bad as a miss).
+    occluded_contour : bool
+        Treat hidden contour points like hidden surface points in the coarse cost.
+    axis_sweep_deg : tuple of float
+        After the candidates, the best pose is also tried turned about the probe axis by these angles
+        (degrees), each refined and render-scored: with most of the probe hidden the refinement hardly
+        turns a pose about the axis, so coarse starts 30 degrees apart leave it tens of degrees off.
+    point_stride : int
+        The coarse cost of all hypotheses uses every ``point_stride``-th point of each view.
+    refine_region : bool
+        Use the tracker's region (colour contour) term in the full refinement too. Off by default: with
+        the hand over much of the probe it drags even the true pose away (on the development scans, three
+        frames from the truth ended 8-64 mm and 18-110 deg off where depth alone stayed within 1-10 mm and
+        a few degrees).
 
     Returns
     -------
@@ -266,12 +313,13 @@ def global_search(
     extent = float(np.linalg.norm(vm.bbox_dims))
     P = P[np.abs(P[:, 2] - zmed) < extent]
     c = P.mean(axis=0)
+    ps = max(int(point_stride), 1)  # the coarse cost ranks; every second point does
     sub = ViewModel(
         vm.directions[::view_stride],
-        vm.surface_points[::view_stride],
-        vm.surface_normals[::view_stride],
-        vm.contour_points[::view_stride],
-        vm.contour_normals[::view_stride],
+        vm.surface_points[::view_stride, ::ps],
+        vm.surface_normals[::view_stride, ::ps],
+        vm.contour_points[::view_stride, ::ps],
+        vm.contour_normals[::view_stride, ::ps],
         vm.center,
         vm.bbox_dims,
         vm.visible_centroids[::view_stride],
@@ -288,38 +336,61 @@ def global_search(
         t = np.concatenate([t + sh * zax for sh in shifts])
     boundary = m ^ ndimage.binary_erosion(m)
     dist_out = ndimage.distance_transform_edt(~boundary)
-    costs = np.empty(len(R))
-    for s in range(0, len(R), 512):
-        sl = slice(s, s + 512)
-        costs[sl] = coarse_scores(
-            R[sl], t[sl], views[sl], sub, m, depth, dist_out, K, occluded_cost=occluded_cost
-        )
+    n_plain = len(R) // (len(axis_shifts) + 1)  # the unshifted hypotheses come first
+
+    def cost_of(
+        Rs: np.ndarray, ts: np.ndarray, vs: np.ndarray, tolerant: bool, view_model: ViewModel
+    ) -> np.ndarray:
+        out = np.empty(len(Rs))
+        for s in range(0, len(Rs), 512):
+            sl = slice(s, s + 512)
+            out[sl] = coarse_scores(
+                Rs[sl],
+                ts[sl],
+                vs[sl],
+                view_model,
+                m,
+                depth,
+                dist_out,
+                K,
+                occluded_cost=occluded_cost if tolerant else OCCLUDED_COST,
+                occluded_contour=occluded_contour and tolerant,
+            )
+        return out
+
+    # two candidate lists: the strict cost (a hidden point is a miss) on the unshifted hypotheses, which
+    # suits a probe in plain view, and the occlusion-tolerant cost on all of them (shifted along the axis,
+    # hidden points cost ``occluded_cost``), which suits a probe mostly under the hand; half the candidates
+    # and ``n_refine`` full refinements each
+    tolerant_needed = bool(axis_shifts) or occluded_cost != OCCLUDED_COST or occluded_contour
+    lists = [
+        (False, np.argsort(cost_of(R[:n_plain], t[:n_plain], views[:n_plain], False, sub), kind="stable"))
+    ]
+    if tolerant_needed:
+        lists.append((True, np.argsort(cost_of(R, t, views, True, sub), kind="stable")))
     # stage 2: a quick depth-only ICG refinement of the best coarse hypotheses, then re-scored
     depth32 = depth.astype(np.float32)
     img = color if color is not None else np.zeros(depth.shape + (3,), np.uint8)
     quick = ICGConfig(use_region=False, n_passes=3, min_valid_fraction=0.0, min_valid_points=0)
-    cand = np.argsort(costs, kind="stable")[:n_candidates]
-    refined = []
-    for k in cand:
-        tr = ICGTracker(vm, K, quick)
-        tr.reset(make_T(R[k], t[k]))
-        T = tr.track(img, depth32).T
-        i = vm.closest_view(T)
-        cost = coarse_scores(
-            T[None, :3, :3],
-            T[None, :3, 3],
-            np.array([i]),
-            vm,
-            m,
-            depth,
-            dist_out,
-            K,
-            occluded_cost=occluded_cost,
-        )[0]
-        refined.append((float(cost), T))
-    refined.sort(key=lambda x: x[0])
+    per_list = max(n_candidates // len(lists), 1)
+    starts: list[np.ndarray] = []
+    seen: set[int] = set()
+    for tolerant, order in lists:
+        refined = []
+        for k in [int(k) for k in order if int(k) not in seen][:per_list]:
+            seen.add(k)
+            tr = ICGTracker(vm, K, quick)
+            tr.reset(make_T(R[k], t[k]))
+            T = tr.track(img, depth32).T
+            i = vm.closest_view(T)
+            cost = cost_of(T[None, :3, :3], T[None, :3, 3], np.array([i]), tolerant, vm)[0]
+            refined.append((float(cost), T))
+        refined.sort(key=lambda x: x[0])
+        starts += [T for _, T in refined[:n_refine]]
     # stage 3: full refinement and a rendered score of the best few
-    cfg = ICGConfig(use_region=color is not None, min_valid_fraction=0.0, min_valid_points=0)
+    cfg = ICGConfig(
+        use_region=refine_region and color is not None, min_valid_fraction=0.0, min_valid_points=0
+    )
     best = SearchResult(None, 0.0, 0.0, 0.0, len(R))
     flip = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
 
@@ -331,15 +402,18 @@ def global_search(
         for _ in range(refine_frames):
             T = tr.track(img, depth32).T
         score, iou, ds = render_score(mesh, T, m, depth, K, color=color)
+        tried.append((score, T))
         if score > best.score:
             best = SearchResult(T, score, iou, ds, len(R))
         return score, T
+
+    tried: list[tuple[float, np.ndarray]] = []
 
     turns = [
         make_T(so3_exp(np.array([0.0, 0.0, 2 * np.pi * k / axis_turns])), np.zeros(3))
         for k in range(axis_turns)
     ]
-    for _, T_c in refined[:n_refine]:
+    for T_c in starts:
         # each candidate turned about the probe axis (z of {P}) by multiples of 360 / axis_turns degrees,
         # each refined and then its refined result's 180-degree twin too: every linear probe is nearly
         # symmetric under that turn, and with the hand hiding much of it a probe seen turned by a quarter
@@ -347,6 +421,12 @@ def global_search(
         for T_turn in turns:
             _, T_a = refine_and_score(T_c @ T_turn)
             refine_and_score(T_a @ flip)
+    if best.T is not None and axis_sweep_deg:
+        T_best = best.T
+        for a in axis_sweep_deg:
+            refine_and_score(T_best @ make_T(so3_exp(np.array([0.0, 0.0, np.radians(a)])), np.zeros(3)))
+    if best.T is not None:
+        best.rival_score = rival_score(best.T, tried)
     if best.T is not None and twin_check:
         # the whole-image score hardly tells the best pose from its 180-degree twin: let the pixels where
         # the two differ (the probe's asymmetric parts) decide
@@ -354,5 +434,5 @@ def global_search(
         cost, cost_twin, n = twin_costs(mesh, best.T, T_twin, m, depth, K, color)
         if n > 0 and cost_twin < cost:
             score, iou, ds = render_score(mesh, T_twin, m, depth, K, color=color)
-            best = SearchResult(T_twin, score, iou, ds, len(R))
+            best = SearchResult(T_twin, score, iou, ds, len(R), best.rival_score)
     return best
