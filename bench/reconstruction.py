@@ -48,7 +48,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 # phantom -> (scan mode, seconds): see the module docstring for why.
-PLAN: dict[str, tuple[str, float]] = {"A": ("linear", 10.0), "B": ("linear", 8.0), "C": ("spiral", 16.0)}
+PLAN: dict[str, tuple[str, float]] = {"A": ("linear", 10.0), "B": ("linear", 8.0), "C": ("spiral", 12.0)}
 DICE_MIN, ASD_MAX_MM = 0.85, 1.0
 COMPARISONS = (
     "est_vs_true",

@@ -205,3 +205,25 @@ def test_frame_poses_skip_the_settling_after_a_reacquisition() -> None:
     fl = poses_at(frames, 0.0, times, Ts, late, max_gap_s=0.1, settle_s=0.1)
     assert not fl.ok[(t >= 99) & (t < 199)].any() and fl.ok[(t >= 200) & (t < 300)].all()
     assert fp.missing == plain.missing and fp.gap == plain.gap
+
+
+def test_unimaged_pixels_are_not_pasted() -> None:
+    from mlrecon.compound.reconstruct import mark_unimaged
+
+    f = np.full((1, 10, 4), 90, np.uint8)  # rows = depth
+    f[0, :, 0] = 0  # a column with no echo at all (lifted off the surface)
+    f[0, 6:, 1] = 0  # the beam meets air at row 6
+    f[0, 3:5, 2] = 0  # an anechoic vessel with tissue below it
+    m = mark_unimaged(f)[0]
+    assert not m[:, 0].any() and not m[6:, 1].any() and m[:6, 1].all()
+    assert (m[3:5, 2] == 1).all() and (m[:, 3] == 90).all()
+    g = Grid(np.zeros(3), np.ones(3), (4, 10, 1))
+    T = make_T(np.eye(3), np.zeros(3))[None]  # pixel (u, v) -> voxel (u, v, 0)
+    r = Reconstructor(g, (10, 4), Settings(skip_unimaged=True))
+    r.add_frames(f, T)
+    values, count = r.snapshot()
+    assert count.sum() == 10 + 6 + 10  # columns 3, 1 (to the air) and 2
+    assert values[0, 3:5, 2].tolist() == [1, 1] and count[0, :, 0].sum() == 0
+    plain = Reconstructor(g, (10, 4), Settings())
+    plain.add_frames(f, T)
+    assert plain.snapshot()[1].sum() == 40

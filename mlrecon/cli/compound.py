@@ -72,6 +72,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(default 0.2, as the pipeline's compound stage)",
     )
     p.add_argument(
+        "--paste-unimaged",
+        action="store_true",
+        help="recordings: also paste the black pixels below the deepest echo of each column (default: "
+        "they carry no signal and are not pasted, as in the pipeline's compound stage)",
+    )
+    p.add_argument(
         "--max-memory-mb",
         type=float,
         default=4096.0,
@@ -141,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
             interpolation=args.interpolation or "nearest",
             compounding=args.compounding or "mean",
             hole_filling=_holes(args.fill or "gradient"),
+            skip_unimaged=not args.paste_unimaged,
             max_bytes=max_bytes,
         )
         backend = _backend(args.backend, False)

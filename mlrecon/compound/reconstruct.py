@@ -42,6 +42,11 @@ class Settings:
         Fan mask (see :func:`masks.fan_mask`); disabled while both angles are 0.
     pixel_rejection_threshold : float or None
         Pixels darker than this are not pasted (PLUS's PixelRejectionThreshold).
+    skip_unimaged : bool
+        Do not paste the pixels below the deepest non-zero pixel of their column: no echo from there down
+        means the beam carried nothing (a probe end lifted off a curved surface, air below the tissue),
+        not dark tissue. Implemented for both backends as: such pixels set to 0, every other pixel raised
+        to at least 1, and a rejection threshold of at least 1 (so a pasted anechoic pixel reads 1, not 0).
     hole_filling : list of HoleFillingElement
         Applied in order after the last frame (empty: no hole filling).
     max_bytes : int
@@ -59,6 +64,7 @@ class Settings:
     fan_radius_start_px: float = 0.0
     fan_radius_stop_px: float = 500.0
     pixel_rejection_threshold: float | None = None
+    skip_unimaged: bool = False
     hole_filling: list[HoleFillingElement] = dataclasses.field(default_factory=list)
     max_bytes: int = DEFAULT_MAX_BYTES
 
@@ -67,6 +73,14 @@ class Settings:
             raise UserError(f"interpolation {self.interpolation!r} is not nearest or linear")
         if self.compounding not in ("latest", "mean", "maximum"):
             raise UserError(f"compounding mode {self.compounding!r} is not latest, mean or maximum")
+
+
+def mark_unimaged(frames: np.ndarray) -> np.ndarray:
+    """(N, H, W) frames with the pixels below the deepest non-zero pixel of each column set to 0 and all
+    others raised to at least 1 (see :attr:`Settings.skip_unimaged`); rows run down the depth."""
+    lit = np.asarray(frames) > 0
+    imaged = np.flip(np.maximum.accumulate(np.flip(lit, axis=1), axis=1), axis=1)
+    return np.where(imaged, np.maximum(frames, 1), 0).astype(frames.dtype)
 
 
 class Reconstructor:
@@ -90,6 +104,9 @@ class Reconstructor:
         backend: str = "numpy",
     ) -> None:
         settings.validate()
+        if settings.skip_unimaged:
+            thr = settings.pixel_rejection_threshold
+            settings = dataclasses.replace(settings, pixel_rejection_threshold=max(1.0, thr or 0.0))
         self._plus_fixed = settings.plus_arithmetic and settings.plus_fixed_point
         self.grid = grid
         self.settings = settings
@@ -163,6 +180,8 @@ class Reconstructor:
             frames = frames.astype(self.dtype)
         if frames.shape[0] == 0:
             return 0
+        if self.settings.skip_unimaged:
+            frames = mark_unimaged(frames)
         fx = self.index_matrices(T_ref_image)
         self.frames_added += frames.shape[0]
         if self.backend == "opencl":

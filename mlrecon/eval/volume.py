@@ -5,8 +5,9 @@ Protocol (documented in docs/compounding.md):
 1. The truth label volume (simulator: phantom frame, labels 0..5) is resampled into the compounded volume's
    grid by nearest neighbour through ``T_vol_labels`` (for a simulated recording ``T_C_Phantom`` from
    /truth/phantom_pose), so both live voxel for voxel in one grid. Only voxels the reconstruction covers
-   (non-zero coverage or a non-zero value, which hole filling gives the gaps between frames; cracks of
-   ``2 * close_vox`` voxels closed) take part.
+   take part: pixel hits (non-zero coverage) and hole-filled voxels within 2 voxels of a hit (the gaps
+   between frames; the fill reaches further out beyond the sweep, where it only extrapolates), or without a
+   coverage volume every non-zero voxel; cracks of ``2 * close_vox`` voxels closed.
 2. Each connected component (26-connectivity) of a truth structure class (lesion, vessel) is segmented in
    its neighbourhood of the smoothed compounded volume. The smoothing (Gaussian, ``sigma_vox``) is a
    normalised convolution over the voxels with data, so the uncovered zeros beyond the edge of the
@@ -286,10 +287,15 @@ class _Prepared:
         truth: np.ndarray,
         sigma_vox: float,
         close_vox: int,
+        reach_vox: int = 2,
     ) -> None:
         data = values > 0
         if coverage is not None:
-            data |= coverage > 0
+            hit = coverage > 0
+            # hole-filled voxels count only near a pixel hit: further out they are extrapolations (the
+            # fill reaches 9 voxels beyond the sides and bottom of the sweep)
+            near_hit = ndimage.binary_dilation(hit, structure=_CONN, iterations=reach_vox)
+            data = (data & near_hit) | hit
         self.covered = ndimage.binary_closing(data, structure=_CONN, iterations=close_vox) | data
         # Smoothed over the voxels with data only, so the edge of the reconstruction does not darken it.
         self.smooth = masked_smooth(values, data, sigma_vox, where=self.covered)

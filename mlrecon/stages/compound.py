@@ -49,6 +49,11 @@ class CompoundVolume(Stage):
         ),
         "compounding": Param(str, "mean", "compounding mode", choices=("latest", "mean", "maximum")),
         "hole_filling": Param(str, "gradient", "hole filling at the end", choices=tuple(_FILLS)),
+        "skip_unimaged": Param(
+            bool,
+            True,
+            "do not paste the black pixels below the deepest echo of each column (no coupling there)",
+        ),
         "max_gap_s": Param(float, 0.1, "skip frames whose neighbouring poses are further apart, s", min=0.0),
         "settle_s": Param(
             float,
@@ -79,6 +84,7 @@ class CompoundVolume(Stage):
             interpolation=c["interpolation"],
             compounding=c["compounding"],
             hole_filling=list(_FILLS[c["hole_filling"]]),
+            skip_unimaged=c["skip_unimaged"],
             max_bytes=int(c["max_memory_mb"] * 2**20),
         )
         b = c["bounds_m"]
