@@ -8,7 +8,8 @@ structure, measures what the pose error alone does to the reconstruction (docs/c
 Labels cannot be averaged, so each structure class is compounded as its own indicator image
 (255 inside the class, 1 elsewhere: 0 stays "no data"): nearest-voxel bin filling, MEAN compounding, the
 same hole filling as the intensity volume; a voxel belongs to the class where the compounded indicator is
-at least 128 (a majority of the frames that reached it), and is covered where it is non-zero.
+at least 128 (a majority of the frames that reached it), and is covered where it was hit or filled within
+``REACH_VOX`` voxels of a hit.
 """
 
 from __future__ import annotations
@@ -17,12 +18,14 @@ import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
+from scipy import ndimage
 
 from mlrecon.compound.grid import Grid
 from mlrecon.compound.plus_config import HoleFillingElement
 from mlrecon.compound.reconstruct import Reconstructor, Settings
 
 INSIDE, OUTSIDE = 255, 1
+REACH_VOX = 2  # hole-filled voxels farther from a pixel hit are not covered
 
 
 @dataclasses.dataclass
@@ -83,9 +86,11 @@ def compound_labels(
         for s in range(0, frames.shape[0], 16):
             ind = np.where(frames[s : s + 16] == cls, INSIDE, OUTSIDE).astype(np.uint8)
             r.add_frames(ind, T[s : s + 16])
-        values, _ = r.finish()
+        values, count = r.finish()
         masks[int(cls)] = values >= 128
-        cov = values > 0
+        # as in the evaluation of intensity volumes: filled voxels count only near a pixel hit
+        hit = count > 0
+        cov = hit | ((values > 0) & ndimage.binary_dilation(hit, np.ones((3, 3, 3), bool), REACH_VOX))
         covered = cov if covered is None else covered & cov
     if covered is None:
         covered = np.zeros(grid.shape, bool)
