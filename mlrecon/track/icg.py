@@ -14,11 +14,12 @@ correspondences, and takes ``n_iterations`` damped Gauss-Newton steps on SE(3):
   step functions as in Stoiber's SRT3D), its variance the residual's variance. The residual is the
   projected contour point's offset from that mean, in pixels.
 
-The step is taken in a twist ``d`` about the model's bounding-box centre, in model axes (so a rotation of
-the probe about its own axis is one coordinate, not a rotation about the camera's origin with a 0.6 m lever
-arm): ``d = -(J^T W J + Lambda + P) ^-1 (J^T W r + P e)``, with a Tikhonov damping ``Lambda`` of the step
-and, with the motion filter on, the information ``P`` of the predicted pose and ``e`` the deviation from
-it; ``T <- T Tc exp(d) Tc^-1``.
+The step is ``delta = -(J^T W J + Lambda)^-1 J^T W r`` with a Tikhonov damping ``Lambda``, as a left twist
+in the camera frame, ``T <- exp(delta) T``; or (``centred_step``, and always with the motion filter) a
+twist ``d`` about the model's bounding-box centre in model axes, so that a rotation of the probe about its
+own axis is one coordinate, not a rotation about the camera's origin with a 0.6 m lever arm:
+``d = -(J^T W J + Lambda + P)^-1 (J^T W r + P e)``, with the information ``P`` of the predicted pose and
+``e`` the deviation from it, ``T <- T Tc exp(d) Tc^-1``.
 
 Motion filter (``motion_filter``): a constant-velocity Kalman filter over the pose and its velocity (both
 as twists about the model centre, model axes). The prediction ``T_prev (+) v dt`` starts the frame and is
@@ -47,7 +48,9 @@ from mlrecon.track.view_model import ViewModel
 class ICGConfig:
     """Tracker settings (SI units; pixel quantities in pixels).
 
-    ``tikhonov_rot`` (1/rad^2) and ``tikhonov_trans`` (1/m^2) damp the step about the model centre. The
+    ``tikhonov_rot`` (1/rad^2) and ``tikhonov_trans`` (1/m^2) damp the step as a left twist in the camera
+    frame (a rotation about the camera's origin); with ``centred_step`` (implied by ``motion_filter``) the
+    step is a twist about the model centre in model axes, damped by ``centred_tikhonov_*``. The
     motion filter (off here, on in ``track.icg``): ``accel_sigma_rot`` (rad/s^2) and ``accel_sigma_trans``
     (m/s^2) are the standard deviation of the acceleration of the constant-velocity model (the velocity
     changes by about ``accel_sigma * dt`` between frames), ``pose_sigma_*`` (rad, m per frame) an extra
@@ -65,8 +68,11 @@ class ICGConfig:
     region_weight: float = 0.2
     use_region: bool = True
     occlusion_m: float = 0.004
-    tikhonov_rot: float = 100.0
+    tikhonov_rot: float = 10.0
     tikhonov_trans: float = 1.0e3
+    centred_step: bool = False
+    centred_tikhonov_rot: float = 100.0
+    centred_tikhonov_trans: float = 1.0e3
     motion_filter: bool = False
     accel_sigma_rot: float = 17.5
     accel_sigma_trans: float = 1.0
@@ -492,7 +498,11 @@ class ICGTracker:
         depth = np.asarray(depth)
         use_region = cfg.use_region and self.hist.initialized
         n_d = n_r = 0
-        lam = np.diag([cfg.tikhonov_trans] * 3 + [cfg.tikhonov_rot] * 3)
+        centred = cfg.centred_step or cfg.motion_filter
+        if centred:
+            lam = np.diag([cfg.centred_tikhonov_trans] * 3 + [cfg.centred_tikhonov_rot] * 3)
+        else:
+            lam = np.diag([cfg.tikhonov_trans] * 3 + [cfg.tikhonov_rot] * 3)
         c_m = self.vm.center
         if cfg.motion_filter:
             T_pred, prior, P_pred = self._predict(dt)
@@ -537,12 +547,15 @@ class ICGTracker:
                         g += (J * wr[:, None]).T @ r
                 if n_d == 0 and n_r == 0:
                     break
-                # the camera-frame system in the twist about the model centre (model axes)
-                A = centred_adjoint(T, c_m)
-                H_data = A.T @ H @ A
-                e = centred_deviation(T, T_pred, c_m)
-                d = -np.linalg.solve(H_data + lam + prior, A.T @ g + prior @ e)
-                T = se3_exp(A @ d) @ T
+                if centred:
+                    # the camera-frame system in the twist about the model centre (model axes)
+                    A = centred_adjoint(T, c_m)
+                    H_data = A.T @ H @ A
+                    e = centred_deviation(T, T_pred, c_m)
+                    d = -np.linalg.solve(H_data + lam + prior, A.T @ g + prior @ e)
+                    T = se3_exp(A @ d) @ T
+                else:
+                    T = se3_exp(-np.linalg.solve(H + lam, g)) @ T
         # quality of the final pose
         sp, sn, _, _ = self._view_points(T)
         _, ok, occ, seen = depth_correspondences(sp, sn, depth, self.K, cfg.valid_radius_m, cfg.occlusion_m)
