@@ -89,6 +89,8 @@ VARIANTS: dict[str, Variant] = {
     "stage1": lambda r, t, T, v: refine_sequence(r, t, T, v, output="stage1"),
     "max_gap_10": lambda r, t, T, v: refine_sequence(r, t, T, v, max_gap=10),
     "max_gap_90": lambda r, t, T, v: refine_sequence(r, t, T, v, max_gap=90),
+    "pad_32": lambda r, t, T, v: refine_sequence(r, t, T, v, pad=32),
+    "pad_128": lambda r, t, T, v: refine_sequence(r, t, T, v, pad=128),
     "online": _online,
     "median15": lambda r, t, T, v: median_filter(T, v, 15),
     "kalman": lambda r, t, T, v: kalman_filter(t, T, v),

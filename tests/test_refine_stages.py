@@ -178,3 +178,19 @@ def test_refiner_splits_at_long_gaps() -> None:
     np.testing.assert_allclose(full[:100][valid[:100]], first[valid[:100]], atol=1e-9)
     r = rotation_angle(np.swapaxes(full[valid, :3, :3], 1, 2) @ scan.clean[valid, :3, :3])
     assert np.rad2deg(r).max() < 5
+
+
+@needs_model
+def test_end_padding_keeps_constant_poses_and_changes_only_the_edges() -> None:
+    refiner = OnnxRefiner()
+    T0 = make_T(so3_exp(np.array([0.1, -0.2, 0.3])), np.array([0.01, 0.02, 0.45]))
+    const = np.repeat(T0[None], 80, axis=0)
+    np.testing.assert_allclose(refiner.refine_dense(const, pad=32), const, atol=1e-6)
+    scan = make_scan(np.random.default_rng(5), mode="free", seconds=40.0)
+    dense = scan.noisy[:1000]
+    plain, padded = refiner.refine_dense(dense), refiner.refine_dense(dense, pad=32)
+    assert padded.shape == plain.shape
+    # the receptive field is +-288 frames: the middle of a 1000-frame sequence does not see the ends
+    np.testing.assert_allclose(padded[300:700], plain[300:700], atol=1e-6)
+    assert not np.allclose(padded[-5:], plain[-5:], atol=1e-6)
+    np.testing.assert_allclose(refiner.refine_dense(dense[:3], pad=32).shape, (3, 4, 4))

@@ -28,14 +28,14 @@ def test_table1_reuses_recordings_and_chain_outputs(tmp_path: Path, monkeypatch:
     opts: dict[str, Any] = {
         "workdir": str(tmp_path),
         "seeds": 1,
-        "seconds": 2.0,
-        "resolution": "320x240",
+        "seconds": 3.0,
+        "resolution": "640x480",
         "modes": "linear",
         "variants": "offline,median15",
     }
     first = table1.run(opts)
     assert calls == ["simulate", "run"]
-    assert sorted(p.name for p in tmp_path.glob("*.mcap")) == ["linear_0_2s.mcap", "linear_0_2s_out.mcap"]
+    assert sorted(p.name for p in tmp_path.glob("*.mcap")) == ["linear_0_3s.mcap", "linear_0_3s_out.mcap"]
     second = table1.run({**opts, "chain": "reuse"})
     assert calls == ["simulate", "run"]  # nothing simulated or run again
     assert second["rows"] == first["rows"]
@@ -43,6 +43,7 @@ def test_table1_reuses_recordings_and_chain_outputs(tmp_path: Path, monkeypatch:
     assert calls == ["simulate", "run", "run"]
     assert third["rows"]["linear/tracked"] == first["rows"]["linear/tracked"]  # replay is deterministic
     rows = first["rows"]
+    assert rows["linear/tracked"]["missing_pct"][0] < 50  # the chain tracked the probe
     # the in-process offline refinement is what the chain's refine stage wrote
     for k in ("APE_mm", "MD_mm", "ARE_deg", "missing_pct"):
         assert rows["linear/offline"][k] == pytest.approx(rows["linear/refined"][k], rel=1e-9, abs=1e-12)

@@ -51,12 +51,25 @@ class OnnxRefiner:
         s1, s2 = self.session.run(self.output_names, {self.input_name: x})
         return s1[0].astype(np.float64), s2[0].astype(np.float64)
 
-    def refine_dense(self, T: np.ndarray, output: Output = "stage2") -> np.ndarray:
-        """Refine a gap-free pose sequence (N, 4, 4) -> (N, 4, 4)."""
+    def refine_dense(self, T: np.ndarray, output: Output = "stage2", pad: int = 0) -> np.ndarray:
+        """Refine a gap-free pose sequence (N, 4, 4) -> (N, 4, 4).
+
+        ``pad`` > 0 extends the sequence by up to ``pad`` frames at each end by point reflection of the
+        encoded sequence about its end frame (``2 x_0 - x_k``: the motion continues at its end velocity)
+        before the network, and drops them after: the network then sees no replicate-padded edge.
+        """
         X = encode_poses(T)
         ref = reference(X)
-        s1, s2 = self.run_normalised(normalise(X, ref))
-        return decode_poses(denormalise(s2 if output == "stage2" else s1, ref))
+        Xn = normalise(X, ref)
+        n = Xn.shape[1]
+        k = min(pad, n - 1)
+        if k > 0:
+            head = 2 * Xn[:, :1] - Xn[:, k:0:-1]
+            tail = 2 * Xn[:, -1:] - Xn[:, -2 : -k - 2 : -1]
+            Xn = np.concatenate([head, Xn, tail], axis=1)
+        s1, s2 = self.run_normalised(Xn)
+        out = s2 if output == "stage2" else s1
+        return decode_poses(denormalise(out[:, k : k + n], ref))
 
 
 def refine_sequence(
@@ -67,6 +80,7 @@ def refine_sequence(
     max_gap: int = 30,
     min_frames: int = 3,
     output: Output = "stage2",
+    pad: int = 0,
 ) -> np.ndarray:
     """Offline refinement of a whole sequence with missing poses.
 
@@ -85,6 +99,8 @@ def refine_sequence(
         Segments shorter than this are passed through unchanged.
     output : {"stage2", "stage1"}
         Which network output to use (stage 1 for the ablation).
+    pad : int
+        Frames of point-reflected extension at each end of a segment (:meth:`OnnxRefiner.refine_dense`).
 
     Returns
     -------
@@ -96,7 +112,7 @@ def refine_sequence(
         if b - a < min_frames:
             continue
         dense = fill_missing(t[a:b], T[a:b], valid[a:b])
-        ref = refiner.refine_dense(dense, output)
+        ref = refiner.refine_dense(dense, output, pad)
         seg_valid = valid[a:b]
         out[a:b][seg_valid] = ref[seg_valid]
     return out
