@@ -158,23 +158,41 @@ def test_search_with_the_hand_over_half_the_probe(cache: Path) -> None:
         assert old.T is None or np.linalg.norm(old.T[:3, 3] - f.T_C_P[:3, 3]) > 0.02
 
 
-def test_stage_rejects_an_ambiguous_search(cache: Path) -> None:
-    # a small visible part that several poses explain about as well: missing, not a guess
+def test_a_symmetric_object_gives_an_ambiguous_search(tmp_path: Path) -> None:
+    # a plain box looks the same turned by 180 degrees about x or y (the twin about z is not a rival):
+    # rivals score as well as the best, so the search cannot be sure
     from mlrecon.render.mesh import make_box
+    from mlrecon.track.global_search import SearchResult
+
+    box = make_box((0.04, 0.02, 0.12), (0.0, 0.0, -0.06))
+    vm = cached_view_model(box, tmp_path, n_views=100, n_surface=100, n_contour=100)
+    sc = TestScene(probe=box, hand=False)
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.1, 0.2, 0.3])), np.random.default_rng(0))
+    res = global_search(vm, box, f.mask, f.depth, f.color, sc.K, n_candidates=48)
+    assert isinstance(res, SearchResult) and res.T is not None
+    assert np.linalg.norm(res.T[:3, 3] - f.T_C_P[:3, 3]) < 0.02
+    assert res.score - res.rival_score < GlobalReinit.params["min_margin"].default
+
+
+def test_stage_rejects_an_ambiguous_search(cache: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import mlrecon.stages.reinit as reinit
+    from mlrecon.track.global_search import SearchResult
 
     p = {k: v.default for k, v in GlobalReinit.params.items()}
-    p["min_score"] = 0.0  # only the margin decides here
     st = GlobalReinit(p, StageContext("reinit", np.random.default_rng(0), cache_dir=cache))
     st.setup()
-    sc = TestScene()
-    sc.hand = make_box((0.10, 0.06, 0.11), (0.0, 0.0, -0.085))
-    f = sc.render(sc.probe_pose_W(-0.04, 0.0, np.array([0.2, 0.1, 0.5])), np.random.default_rng(5))
-    st.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
-    st.process("color", 1, Image(f.color, "rgb8"))
-    st.process("depth", 1, Image(f.depth, "32FC1"))
-    st.process("mask", 1, Image(f.mask.astype(np.uint8) * 255, "mono8"))
-    out = list(st.process("divergence", 1, DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True)))
-    res = st.last_result
-    assert res is not None and res.T is not None
-    assert res.score - res.rival_score < p["min_margin"]
-    assert len(out) == 1 and not out[0].payload.valid
+    st.process("calibration", 0, CameraInfo(np.diag([500.0, 500.0, 1.0]), 64, 48))
+    for port, img in (
+        ("color", Image(np.zeros((48, 64, 3), np.uint8), "rgb8")),
+        ("depth", Image(np.ones((48, 64), np.float32), "32FC1")),
+        ("mask", Image(np.full((48, 64), 255, np.uint8), "mono8")),
+    ):
+        st.process(port, 1, img)
+    chk = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True)
+    T = np.eye(4)
+    for score, rival, valid in ((0.8, 0.77, False), (0.8, 0.70, True), (0.40, 0.0, False), (0.5, 0.3, True)):
+        monkeypatch.setattr(
+            reinit, "global_search", lambda *a, s=score, r=rival, **k: SearchResult(T, s, 0.9, 0.9, 1, r)
+        )
+        out = list(st.process("divergence", 1, chk))
+        assert len(out) == 1 and out[0].payload.valid == valid, (score, rival)

@@ -40,7 +40,7 @@ class GlobalReinit(Stage):
         "n_inplane": Param(int, 12, "in-plane rotations per view", min=1),
         "n_candidates": Param(int, 96, "coarse hypotheses given a quick refinement", min=1),
         "n_refine": Param(int, 3, "hypotheses fully refined and render-scored", min=1),
-        "min_score": Param(float, 0.6, "lowest IoU x depth-agreement score accepted", min=0.0, max=1.0),
+        "min_score": Param(float, 0.45, "lowest rendered score accepted", min=0.0, max=1.0),
         "min_margin": Param(
             float,
             0.05,
