@@ -147,6 +147,10 @@ def test_centred_twist_is_the_adjoint() -> None:
     assert centred_deviation(T2, T, c) == pytest.approx(rot, abs=1e-12)
     shift = np.array([0.01, -0.02, 0.005, 0, 0, 0])
     assert centred_deviation(centred_step(T, shift, c), T, c) == pytest.approx(shift, abs=1e-12)
+    for angle in (1e-9, 0.01, 1.0, 3.0, np.pi - 1e-4):  # the closed-form rotation vector, up to a half turn
+        w = angle * np.array([0.6, -0.48, 0.64])
+        dev = centred_deviation(centred_step(T, np.r_[0, 0, 0, w], c), T, c)
+        assert dev[3:] == pytest.approx(w, abs=1e-8)
 
 
 def _cover(f: Frame, K: np.ndarray, fraction: float, start: float = 0.0, rim: int = 4) -> tuple[Frame, float]:

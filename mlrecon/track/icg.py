@@ -323,12 +323,25 @@ def centred_adjoint(T: np.ndarray, center_m: np.ndarray) -> np.ndarray:
     return A
 
 
+def _rotation_vector(R: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector of one rotation matrix (3, 3), radians: the closed form from the trace and the
+    skew part (a few microseconds; :func:`so3_log` near a half turn)."""
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    v = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if c > 1.0 - 1e-12:
+        return v
+    if c < -0.99:
+        return np.asarray(so3_log(R), float)
+    th = float(np.arccos(c))
+    return v * (th / np.sin(th))
+
+
 def centred_deviation(T: np.ndarray, T_ref: np.ndarray, center_m: np.ndarray) -> np.ndarray:
     """(6,) deviation of pose ``T`` from ``T_ref`` (both (4, 4) T_C_M): the shift of the model point
     ``center_m`` (metres) and the rotation vector (radians), both in ``T_ref``'s model axes."""
     Rr = T_ref[:3, :3]
     dc = Rr.T @ ((T[:3, :3] - Rr) @ center_m + T[:3, 3] - T_ref[:3, 3])
-    return np.concatenate([dc, so3_log(Rr.T @ T[:3, :3])])
+    return np.concatenate([dc, _rotation_vector(Rr.T @ T[:3, :3])])
 
 
 def centred_step(T: np.ndarray, d: np.ndarray, center_m: np.ndarray) -> np.ndarray:
