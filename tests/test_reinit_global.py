@@ -196,3 +196,30 @@ def test_stage_rejects_an_ambiguous_search(cache: Path, monkeypatch: pytest.Monk
         )
         out = list(st.process("divergence", 1, chk))
         assert len(out) == 1 and out[0].payload.valid == valid, (score, rival)
+
+
+def test_twin_pixels_and_the_twin_decision() -> None:
+    from mlrecon.geometry.transforms import make_T, so3_exp
+    from mlrecon.render.mesh import make_box
+    from mlrecon.stages.reinit import twin_decided
+    from mlrecon.track.global_search import SearchResult
+    from mlrecon.track.twin import twin_pixels
+
+    flip = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
+    sc = TestScene(hand=False)
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.3, 2.5])), np.random.default_rng(0))
+    n_all, n_vis = twin_pixels(sc.probe, f.T_C_P, f.T_C_P @ flip, f.depth, sc.K)
+    assert n_vis >= 20  # the ridge in plain view
+    hidden = f.depth.copy()
+    hidden[:] = 0.1  # something right in front of the camera hides every pixel
+    assert twin_pixels(sc.probe, f.T_C_P, f.T_C_P @ flip, hidden, sc.K) == (n_all, 0)
+    box = make_box((0.04, 0.02, 0.12), (0.0, 0.0, -0.06))
+    assert twin_pixels(box, f.T_C_P, f.T_C_P @ flip, f.depth, sc.K) == (0, 0)
+
+    def res(margin: float, pixels: tuple[int, int]) -> SearchResult:
+        return SearchResult(np.eye(4), 0.8, 0.9, 0.9, 1, 0.0, margin, pixels)
+
+    assert twin_decided(res(0.3, (60, 50)), 0.1, 10)
+    assert not twin_decided(res(0.05, (60, 50)), 0.1, 10)  # too close to call
+    assert not twin_decided(res(0.3, (60, 5)), 0.1, 10)  # the ridge is under the hand
+    assert twin_decided(res(float("nan"), (3, 0)), 0.1, 10)  # a symmetric mesh: nothing to decide

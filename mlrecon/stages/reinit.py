@@ -14,6 +14,17 @@ from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_
 from mlrecon.track.view_model import cached_view_model
 
 
+def twin_decided(res: SearchResult, min_margin: float, min_pixels: int) -> bool:
+    """Whether the search's 180-degree twin decision can be trusted: the mesh looks the same as its twin
+    from here (under ``min_pixels`` differing pixels even unoccluded: nothing to decide), or the twin test
+    saw at least ``min_pixels`` and decided by at least ``min_margin``. When the parts that tell the twins
+    apart are hidden (by the hand), or the costs are too close, the pose is a coin flip: not trusted."""
+    n_all, n_visible = res.twin_pixels
+    if n_all < min_pixels:
+        return True
+    return n_visible >= min_pixels and bool(res.twin_margin >= min_margin)
+
+
 @register_stage("reinit.global")
 class GlobalReinit(Stage):
     """On every diverged check (including "tracker has no pose", which gives the first pose), search the
@@ -47,6 +58,16 @@ class GlobalReinit(Stage):
             "reject when a rival pose (10 mm / 10 deg away, not the twin) scores within this of the best",
             min=0.0,
             max=1.0,
+        ),
+        "twin_min_margin": Param(
+            float,
+            0.1,
+            "reject when the twin test decides by less than this (0..1) or on under twin_min_pixels pixels",
+            min=0.0,
+            max=1.0,
+        ),
+        "twin_min_pixels": Param(
+            int, 10, "fewest visible pixels telling the pose from its 180-degree twin", min=0
         ),
         "axis_shifts": Param(
             list,
@@ -100,6 +121,8 @@ class GlobalReinit(Stage):
         if res.T is None or res.score < float(self.pv["min_score"]):
             return Pose.missing()
         if res.score - res.rival_score < float(self.pv["min_margin"]):
+            return Pose.missing()
+        if not twin_decided(res, float(self.pv["twin_min_margin"]), int(self.pv["twin_min_pixels"])):
             return Pose.missing()
         return Pose(res.T)
 

@@ -3,17 +3,22 @@
 1. Hypotheses: every view of the sparse view model (directions on a sphere) times ``n_inplane`` rotations
    about the viewing ray. Each rotation puts the model so that the camera sees it from that view; the
    translation makes the view's visible-surface centroid coincide with the centroid of the masked depth
-   (``t = c_cloud - R c_view``); optionally (``axis_shifts``) also shifted along the probe axis.
+   (``t = c_cloud - R c_view``), and also shifted along the probe axis (``axis_shifts``, fractions of the
+   mesh length): with the hand over one end of the probe the cloud is the other end.
 2. Coarse score of all hypotheses at once from the sparse points: the view's surface points must land in
    the mask on a measured depth that agrees (truncated absolute depth error), its contour points on the
-   mask's boundary (truncated distance transform).
-3. The best ``n_candidates`` get a quick depth-only ICG refinement and are re-scored the same way; the
-   best ``n_refine`` of those, and their twins turned by 180 degrees about the probe axis (the near
-   symmetry of every linear probe), are refined fully (depth and region terms) and scored by rendering the
-   mesh (:func:`render_score`: mask IoU, depth agreement and, where the mesh has colours, colour
-   agreement). The candidates also start turned by quarter turns about the probe axis (``axis_turns``).
+   mask's boundary (truncated distance transform). Two candidate lists: the strict cost (a point hidden
+   behind a nearer measurement is a miss) on the unshifted hypotheses, and the occlusion-tolerant cost
+   (hidden points cost ``occluded_cost``) on all of them.
+3. The best candidates of each list get a quick depth-only ICG refinement and are re-scored the same way;
+   the best ``n_refine`` of each, started at ``axis_turns`` turns about the probe axis, and the 180-degree
+   twins of their results are refined on depth (``refine_region`` adds the colour contour term) and
+   scored by rendering the mesh (:func:`render_score`: mask IoU, depth agreement and, where the mesh has
+   colours, colour agreement).
 4. The best pose and its 180-degree twin are compared on the pixels where their renderings differ
    (:func:`~mlrecon.track.twin.twin_costs`): the probe's asymmetric parts decide (``twin_check``).
+5. ``SearchResult.rival_score`` is the best score of a refined pose far from the best and from its twin:
+   a caller rejects the search when a rival comes too close (the frame does not decide the pose).
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import render
 from mlrecon.track.divergence import backproject_mask
 from mlrecon.track.icg import ICGConfig, ICGTracker
-from mlrecon.track.twin import twin_costs
+from mlrecon.track.twin import twin_costs, twin_pixels
 from mlrecon.track.view_model import ViewModel, view_pose
 
 OCCLUDED_COST = 1.0
@@ -40,7 +45,10 @@ class SearchResult:
     """Best pose ``T`` (4, 4) T_C_M (None if nothing fitted), its ``score`` in [0, 1], ``iou``, the depth
     agreement ``depth_score``, the number of hypotheses tried, and ``rival_score``: the best score of a
     refined pose that differs from ``T`` (and from its 180-degree twin) by more than 10 mm or 10 degrees
-    (0 if none): a rival within a few hundredths of ``score`` means the frame does not decide the pose."""
+    (0 if none): a rival within a few hundredths of ``score`` means the frame does not decide the pose;
+    ``twin_margin``: how much more the twin costs than ``T`` in the twin test (NaN without it), and
+    ``twin_pixels``: (all, visible) pixels telling ``T`` from its twin
+    (:func:`~mlrecon.track.twin.twin_pixels`)."""
 
     T: np.ndarray | None
     score: float
@@ -48,6 +56,8 @@ class SearchResult:
     depth_score: float
     n_hypotheses: int
     rival_score: float = 0.0
+    twin_margin: float = float("nan")
+    twin_pixels: tuple[int, int] = (0, 0)
 
 
 def _rot_a_to_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -435,4 +445,8 @@ def global_search(
         if n > 0 and cost_twin < cost:
             score, iou, ds = render_score(mesh, T_twin, m, depth, K, color=color)
             best = SearchResult(T_twin, score, iou, ds, len(R), best.rival_score)
+        best.twin_margin = abs(cost_twin - cost)
+        T_fin = best.T
+        assert T_fin is not None
+        best.twin_pixels = twin_pixels(mesh, T_fin, T_fin @ flip, depth, K)
     return best

@@ -65,6 +65,40 @@ def _mask_costs(
     return np.where(r.mask & mask, dz, cost)
 
 
+def _differing(ra: RenderResult, rb: RenderResult, differ_m: float, differ_rgb: float) -> np.ndarray:
+    """(H, W) bool: pixels where two renderings differ (silhouette, depth by ``differ_m``, colour by
+    ``differ_rgb``)."""
+    differ = ra.mask ^ rb.mask
+    both = ra.mask & rb.mask
+    dcol = np.abs(ra.color.astype(np.float64) - rb.color.astype(np.float64)).sum(axis=-1)
+    return np.asarray(differ | (both & ((np.abs(ra.depth - rb.depth) > differ_m) | (dcol > differ_rgb))))
+
+
+def twin_pixels(
+    mesh: Mesh,
+    T_a: np.ndarray,
+    T_b: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    *,
+    occlusion_m: float = 0.004,
+    differ_m: float = 0.002,
+    differ_rgb: float = 45.0,
+) -> tuple[int, int]:
+    """How many pixels tell ``T_a`` from ``T_b`` (4, 4): (all where the renderings differ, those of them not
+    hidden behind a nearer measurement in ``depth`` (H, W) metres). Few of either: from this viewpoint the
+    mesh looks the same in both poses (a symmetric mesh); many in all but few visible: the parts that tell
+    them apart are hidden (by the hand), and the twin cannot be decided in this frame."""
+    H, W = depth.shape
+    depth = np.asarray(depth, np.float64)
+    ra, rb = render(mesh, T_a, K, W, H), render(mesh, T_b, K, W, H)
+    differ = _differing(ra, rb, differ_m, differ_rgb)
+    n_all = int(differ.sum())
+    for r in (ra, rb):
+        differ &= ~(r.mask & (depth > 0) & (depth < r.depth - occlusion_m))
+    return n_all, int(differ.sum())
+
+
 def twin_costs(
     mesh: Mesh,
     T_a: np.ndarray,
@@ -126,10 +160,7 @@ def twin_costs(
     m = np.asarray(mask) != 0
     depth = np.asarray(depth, np.float64)
     ra, rb = render(mesh, T_a, K, W, H), render(mesh, T_b, K, W, H)
-    differ = ra.mask ^ rb.mask
-    both = ra.mask & rb.mask
-    dcol = np.abs(ra.color.astype(np.float64) - rb.color.astype(np.float64)).sum(axis=-1)
-    differ |= both & ((np.abs(ra.depth - rb.depth) > differ_m) | (dcol > differ_rgb))
+    differ = _differing(ra, rb, differ_m, differ_rgb)
     for r in (ra, rb):
         differ &= ~(r.mask & (depth > 0) & (depth < r.depth - occlusion_m))
     n = int(differ.sum())
