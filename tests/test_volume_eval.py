@@ -136,3 +136,28 @@ def test_rigid_registration_recovers_a_shift() -> None:
     np.testing.assert_allclose(T[:3, :3], np.eye(3), atol=0.01)
     same = register_rigid(fixed, fixed, n_samples=8000)
     np.testing.assert_allclose(same, np.eye(4), atol=1e-3)
+
+
+def test_eval_volume_cli_registers_onto_the_reference(tmp_path, capsys) -> None:
+    import argparse
+    import json
+
+    from mlrecon.cli import eval_volume
+    from mlrecon.io.volume_io import write_volume
+
+    vol, labels = _phantom()
+    shifted = Volume(vol.data, vol.spacing, vol.origin + np.array([0.0015, 0.0, 0.0]))  # 3 voxels off
+    write_volume(tmp_path / "ref.nrrd", vol)
+    write_volume(tmp_path / "est.nrrd", shifted)
+    write_volume(tmp_path / "labels.nrrd", Volume(labels, vol.spacing, shifted.origin))
+    res = {}
+    for reg in (False, True):
+        p = argparse.ArgumentParser()
+        eval_volume.add_arguments(p)
+        argv = ["--volume", str(tmp_path / "est.nrrd"), "--truth", str(tmp_path / "labels.nrrd")]
+        argv += ["--same-frame", "--reference", str(tmp_path / "ref.nrrd"), "--json", "--sigma", "1"]
+        assert eval_volume.run(p.parse_args(argv + (["--register"] if reg else []))) == 0
+        res[reg] = json.loads(capsys.readouterr().out)["structures"]
+    lesion = {r: next(s for s in res[r] if s["name"] == "lesion") for r in res}
+    assert lesion[False]["dice"] < 0.85
+    assert lesion[True]["dice"] > 0.95 and lesion[True]["asd_mm"] < 0.2

@@ -32,6 +32,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="volume compounded with true poses: compare segmentations with it instead of the labels",
     )
+    p.add_argument(
+        "--register",
+        action="store_true",
+        help="with --reference: register the volume rigidly onto it first (the paper's protocol)",
+    )
     p.add_argument("--sigma", type=float, default=2.0, help="smoothing before segmentation, voxels")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
@@ -75,9 +80,18 @@ def run(args: argparse.Namespace) -> int:
         from mlrecon.eval.volume import resample_volume
 
         rv = read_volume(args.reference)
-        ref = resample_volume(rv, vol)
         rc_p = coverage_path(args.reference)
-        ref_cov = resample_volume(read_volume(rc_p), vol) if rc_p.is_file() else None
+        rc = read_volume(rc_p) if rc_p.is_file() else None
+        T_vol_ref = None
+        if args.register:
+            from mlrecon.eval.volume import register_rigid
+
+            T_ref_vol = register_rigid(
+                vol, rv, moving_coverage=coverage, fixed_coverage=None if rc is None else rc.data
+            )
+            T_vol_ref = np.linalg.inv(T_ref_vol)
+        ref = resample_volume(rv, vol, T_vol_ref)
+        ref_cov = resample_volume(rc, vol, T_vol_ref) if rc is not None else None
     metrics = evaluate(
         vol, truth, coverage=coverage, reference=ref, reference_coverage=ref_cov, sigma_vox=args.sigma
     )
