@@ -18,8 +18,8 @@ Options (``-o KEY=VALUE``):
   as ``no_pose_checks``; a **missed** check is a consistent verdict on a wrong pose. Reported per scan and
   in total: ``false_alarms_per_5min`` (the goal: at most 1), ``true_alarms``, ``missed``, and the time
   without a pose (``no_pose_s``: stream seconds of missing /probe/pose/tracked after its first valid
-  pose, and ``first_pose_s``). ``alarms_all_per_min`` is the older count: every diverged check after the
-  first consistent one.
+  pose, and ``first_pose_s``; ``scans_without_pose`` counts the scans with no valid pose at all).
+  ``alarms_all_per_min`` is the older count: every diverged check after the first consistent one.
 * ``mode=recovery``: the chain on fault scans (``faults`` = occlusion,out-of-view,rapid, ``trials``
   default 10, cycling through them): whether the detector fired and whether tracking was back (valid,
   within 5 mm and 5 deg of the truth) within 1 s of the probe being visible again.
@@ -312,7 +312,11 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
             m.update(cls)
             m["first_pose_s"] = first_s
             m["no_pose_s"] = no_pose_s
-            for k, v in (*cls.items(), ("no_pose_s", no_pose_s)):
+            for k, v in (
+                *cls.items(),
+                ("no_pose_s", no_pose_s),
+                ("scans_without_pose", int(first_s is None)),
+            ):
                 totals[k] = totals.get(k, 0) + v
             runs.append(m)
             if not opts.get("keep"):
