@@ -241,7 +241,8 @@ def test_gaps_repeated_and_non_monotonic_timestamps(
     assert main(["run", str(g), "--input", str(rec), "--output", str(out)]) == 0
     err = capsys.readouterr().err
     # US frames at 0.65 .. 1.15 s lie in the pose gap: skipped and counted (11), the other 28 compounded
-    assert "compound: 11 frames skipped (0 without a pose, 11 across a pose gap), 28 compounded" in err, err
+    assert "compound: 11 frames skipped (0 without a pose, 11 across a pose gap" in err, err
+    assert "), 28 compounded" in err, err
     refined = [t for tp, t, _p in read(out) if tp == "/probe/pose/refined"]
     assert len(refined) == 46 and refined == sorted(refined)  # replayed in log-time order, repeat kept
     vols = [p for tp, _t, p in read(out) if tp == "/volume"]

@@ -320,6 +320,25 @@ def residuals_from_recording(
     return residuals(est.t_ns * 1e-9, est.T, est.valid & ok, Tt)
 
 
+def _git_head(repo: Path) -> str:
+    """The commit checked out in ``repo`` read from .git (no subprocess), or "" outside a checkout."""
+    git = repo / ".git"
+    try:
+        head = (git / "HEAD").read_text().strip()
+        if not head.startswith("ref: "):
+            return head
+        ref = head[5:]
+        loose = git / ref
+        if loose.is_file():
+            return loose.read_text().strip()
+        for line in (git / "packed-refs").read_text().splitlines():
+            if line.endswith(" " + ref):
+                return line.split(" ", 1)[0]
+    except OSError:
+        pass
+    return ""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m mlrecon.refine.fit OUT.json REC.mcap...``: fit the model to the tracked poses of the
     recordings (outputs of the tracking chain, with /truth/probe_pose) and write the JSON that
@@ -327,7 +346,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     offsets; key ``fit``: the fit as is)."""
     import argparse
     import json
-    import subprocess
 
     p = argparse.ArgumentParser(prog="python -m mlrecon.refine.fit", description=main.__doc__)
     p.add_argument("out", type=Path, help="JSON file to write")
@@ -337,9 +355,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     scans = [residuals_from_recording(r) for r in a.recordings]
     model, report = fit_error_model(scans)
     repo = Path(__file__).resolve().parents[2]
-    commit = subprocess.run(
-        ["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
+    commit = _git_head(repo)
     # The constant offsets stay in "fit" only: no filter of the pose stream can see them (see the module
     # docstring of mlrecon.refine.noise), so the training and benchmark model leaves them out.
     zero = (0.0, 0.0, 0.0)
