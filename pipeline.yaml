@@ -24,7 +24,7 @@ stages:
   - name: detect
     uses: detect.divergence
     inputs: {mask: /probe/mask, depth: /camera/depth, calibration: /camera/calibration,
-             pose: /probe/pose/raw}
+             pose: /probe/pose/raw, color: /camera/color}   # color: the twin check's colour evidence
     outputs: {divergence: /probe/divergence}
 
   - name: reinit

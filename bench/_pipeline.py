@@ -34,3 +34,12 @@ def pipeline_subset(stage_names: Sequence[str], record: Sequence[str] | None = N
     lines = [f"seed: {seed}", f"record: {recorded}", "stages:"]
     lines += [f"  - {blocks[n]}" for n in blocks if n in stage_names]
     return "\n".join(lines) + "\n"
+
+
+def simulate_args(
+    mode: str, seed: int, seconds: float, resolution: str, out: Path, faults: str = "", phantom: str = "A"
+) -> list[str]:
+    """``mlrecon simulate`` arguments of a tracking-bench scan (no label volume: the benches score poses)."""
+    args = ["simulate", "--mode", mode, "--phantom", phantom, "--seconds", str(seconds), "--seed", str(seed)]
+    args += ["--resolution", resolution, "--no-labels", "--out", str(out)]
+    return args + (["--faults", faults] if faults else [])

@@ -110,24 +110,7 @@ def _simulate(rec: Path, mode: str, seconds: float, seed: int, resolution: str) 
     if rec.is_file():
         return
     part = rec.with_name(rec.stem + ".part.mcap")
-    _cli(
-        [
-            "simulate",
-            "--mode",
-            mode,
-            "--phantom",
-            "A",
-            "--seconds",
-            str(seconds),
-            "--seed",
-            str(seed),
-            "--resolution",
-            resolution,
-            "--no-labels",
-            "--out",
-            str(part),
-        ]
-    )
+    _cli(_pipeline.simulate_args(mode, seed, seconds, resolution, part))
     part.rename(rec)
 
 

@@ -58,25 +58,7 @@ def _mlrecon(*args: str) -> None:
 
 
 def simulate(out: Path, mode: str, seed: int, seconds: float, resolution: str, faults: str = "") -> Path:
-    args = [
-        "simulate",
-        "--mode",
-        mode,
-        "--phantom",
-        "A",
-        "--seconds",
-        str(seconds),
-        "--seed",
-        str(seed),
-        "--resolution",
-        resolution,
-        "--no-labels",
-        "--out",
-        str(out),
-    ]
-    if faults:
-        args += ["--faults", faults]
-    _mlrecon(*args)
+    _mlrecon(*_pipeline.simulate_args(mode, seed, seconds, resolution, out, faults))
     return out
 
 
