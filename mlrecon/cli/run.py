@@ -55,16 +55,15 @@ def _input_metadata(input_path: Path | None) -> dict[str, dict[str, str]]:
 def _settings_probe_mesh(graph: Any) -> Any:
     """The probe mesh the graph's ``probe.mesh`` setting names (the generated default without one), for the
     Rerun view; None where it cannot be read (the tracking stages report that themselves)."""
-    from mlrecon.track.probe_model import probe_mesh_in_P
+    import numpy as np
 
-    probe = graph.settings.get("probe") if isinstance(graph.settings, dict) else None
-    path = probe.get("mesh") if isinstance(probe, dict) else None
-    frame = probe.get("mesh_frame", "auto") if isinstance(probe, dict) else "auto"
+    from mlrecon.runtime.stage import StageContext
+    from mlrecon.track.probe_model import probe_mesh_from_context
+
+    rng = np.random.default_rng(0)  # unused: the context only resolves the probe settings
+    context = StageContext("rerun", rng, settings=graph.settings, base_dir=graph.base_dir)
     try:
-        if path is None:
-            return probe_mesh_in_P(None)
-        p = Path(str(path)).expanduser()
-        return probe_mesh_in_P(p if p.is_absolute() else graph.base_dir / p, str(frame))
+        return probe_mesh_from_context(context)
     except Exception:
         return None
 

@@ -169,11 +169,7 @@ def segment_component(
         ndimage.binary_erosion(covered, structure=_CONN, iterations=edge_vox) if edge_vox > 0 else covered
     )
     seg = ((smooth < thr) if darker else (smooth > thr)) & near & interior
-    lab, _ = ndimage.label(seg, structure=_CONN)
-    hit = lab[truth_comp & seg]
-    if hit.size == 0:
-        return np.zeros_like(truth_comp)
-    return lab == np.bincount(hit).argmax()
+    return _best_component(seg, truth_comp)
 
 
 def compare_masks(

@@ -222,7 +222,7 @@ class RerunSink:
         blueprint: bool = True,
         probe_mesh: Mesh | None = None,
     ) -> None:
-        self._probe_mesh = probe_mesh
+        self._probe_mesh = probe_mesh3d(probe_mesh) if probe_mesh is not None else None
         self._mesh_shown: dict[str, bool] = {}
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
         # Rerun's automatic "log_time" timeline is the wall clock of the log call; ours is the message time.
@@ -374,7 +374,7 @@ class RerunSink:
         self.rec.log(ent, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]), rr.TransformAxes3D(0.03))
         if self._probe_mesh is not None and not self._mesh_shown.get(ent):
             # logged again after each gap only: the child entity follows the pose's transform
-            self.rec.log(f"{ent}/probe", probe_mesh3d(self._probe_mesh))
+            self.rec.log(f"{ent}/probe", self._probe_mesh)
             self._mesh_shown[ent] = True
 
     def _transform(self, topic: str, ent: str, p: messages.Transform) -> None:
