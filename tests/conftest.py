@@ -64,3 +64,12 @@ def kill_live_run() -> KillLiveRun:
         return t_open, t_kill
 
     return run
+
+
+@pytest.fixture(scope="session")
+def probe_vm(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """The default probe's view model (300 views), built once per test session."""
+    from mlrecon.render.mesh import make_linear_probe
+    from mlrecon.track.view_model import cached_view_model
+
+    return cached_view_model(make_linear_probe(), tmp_path_factory.mktemp("cache"), n_views=300)

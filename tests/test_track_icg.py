@@ -7,10 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy import ndimage
 
 from mlrecon.geometry.transforms import make_T, rotation_angle, se3_exp, so3_exp
-from mlrecon.render.mesh import make_box, make_linear_probe
+from mlrecon.render.mesh import make_box
 from mlrecon.track.icg import (
     ICGConfig,
     ICGTracker,
@@ -20,7 +19,7 @@ from mlrecon.track.icg import (
     depth_system,
     projection_jacobian,
 )
-from mlrecon.track.testscene import Frame, TestScene
+from mlrecon.track.testscene import TestScene, cover_probe
 from mlrecon.track.view_model import cached_view_model, view_model_key
 
 
@@ -90,11 +89,6 @@ def test_view_model_cache(tmp_path: Path) -> None:
     assert on_face.mean() > 0.97
 
 
-@pytest.fixture(scope="module")
-def probe_vm(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
-    return cached_view_model(make_linear_probe(), tmp_path_factory.mktemp("cache"), n_views=300)
-
-
 def test_tracks_a_synthetic_sweep(probe_vm) -> None:  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(1)
     sc = TestScene()
@@ -153,36 +147,12 @@ def test_centred_twist_is_the_adjoint() -> None:
         assert dev[3:] == pytest.approx(w, abs=1e-8)
 
 
-def _cover(f: Frame, K: np.ndarray, fraction: float, start: float = 0.0, rim: int = 4) -> tuple[Frame, float]:
-    """The frame with a band of the probe's pixels across its axis (and a 4-pixel rim) hidden behind a
-    skin-coloured occluder 2 cm in front of the probe (a hand): ``fraction`` of the pixels, beginning
-    ``start`` (a fraction of the pixels) from the handle's end; and the probe's visible fraction."""
-    vv, uu = np.nonzero(f.mask)
-    o = f.T_C_P[:3, 3]
-    a = o - 0.1 * f.T_C_P[:3, 2]  # towards the handle
-
-    def px(p: np.ndarray) -> np.ndarray:
-        return np.array([K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2]])
-
-    axis = (px(a) - px(o)) / np.linalg.norm(px(a) - px(o))
-    s = (uu - px(o)[0]) * axis[0] + (vv - px(o)[1]) * axis[1]
-    hide = np.zeros_like(f.mask)
-    top = (s >= np.quantile(s, max(1.0 - fraction - start, 0.0))) & (s <= np.quantile(s, 1.0 - start))
-    hide[vv[top], uu[top]] = True
-    hide = ndimage.binary_dilation(hide, iterations=rim) & ndimage.binary_dilation(f.mask, iterations=rim)
-    z = float(np.median(f.depth[f.mask]))
-    color, depth = f.color.copy(), f.depth.copy()
-    color[hide] = (214, 160, 128)
-    depth[hide] = np.minimum(np.where(f.mask[hide], f.depth[hide], z), z) - 0.02
-    return Frame(color, depth, f.mask & ~hide, f.T_C_P), float((f.mask & ~hide).sum() / f.mask.sum())
-
-
 def test_a_probe_three_quarters_hidden_stays_tracked(probe_vm) -> None:  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(4)
     sc = TestScene(hand=False)  # the occluder below is the hand
     frames, vis = [], []
     for T in sc.sweep(12, rng, length_m=0.012):
-        f, v = _cover(sc.render(T, rng), sc.K, 0.75, rim=1)
+        f, v = cover_probe(sc.render(T, rng), sc.K, 0.75, rim=1)
         frames.append(f)
         vis.append(v)
     assert max(vis) < 0.26  # three quarters of the probe hidden
@@ -209,7 +179,7 @@ def test_a_probe_covered_completely_is_lost(probe_vm) -> None:  # type: ignore[n
     assert not r.valid and not tr.tracking
     # 97 % hidden: too little left to vouch for the pose
     tr.reset(f.T_C_P, f.color)
-    g, vis = _cover(f, sc.K, 0.97, rim=1)
+    g, vis = cover_probe(f, sc.K, 0.97, rim=1)
     assert vis < 0.05
     assert not tr.track(g.color, g.depth).valid
 
@@ -221,7 +191,7 @@ def test_motion_filter_follows_a_twist_about_the_axis(probe_vm) -> None:  # type
     sc = TestScene(hand=False)
     base = sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.15, 0.0]))
     turn = [make_T(so3_exp(np.array([0.0, 0.0, np.radians(2.0 * k)])), np.zeros(3)) for k in range(16)]
-    frames = [_cover(sc.render(base @ R, rng), sc.K, 0.75, rim=1)[0] for R in turn]
+    frames = [cover_probe(sc.render(base @ R, rng), sc.K, 0.75, rim=1)[0] for R in turn]
     tr = ICGTracker(
         probe_vm, sc.K, ICGConfig(motion_filter=True, min_support_fraction=0.08, occlusion_m=0.01)
     )

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from mlrecon.geometry.transforms import rotation_angle
-from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
+from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose, Scalar
 from mlrecon.runtime.stage import (
     REQUIRED,
     InputPort,
@@ -127,6 +127,11 @@ class TrackerStage(Stage):
     def stop_tracking(self) -> None:
         pass
 
+    def frame_extras(self, t: int) -> tuple[list[Out], bool]:
+        """Extra outputs of the frame just tracked at ``t``, and whether its pose is too uncertain to be
+        released on ``tracked`` (it still goes to ``raw``, for the detector)."""
+        return [], False
+
     def _frame(self, t: int) -> list[Out]:
         c, d = self.colors.get(t), self.depths.get(t)
         if c is None or d is None or self.K is None:
@@ -140,11 +145,13 @@ class TrackerStage(Stage):
             pose = Pose.missing(c.frame_id or "camera")
         else:
             pose = self.track_frame(t, c.data, d.data)
-        out = [Out("raw", t, pose)]
+        extras, uncertain = self.frame_extras(t)
+        out = [Out("raw", t, pose), *extras]
+        kept = Pose.missing(pose.frame_id) if uncertain and pose.valid else pose
         if self.pv["hold_for_checks"]:
-            out += self.held.add(t, pose)
+            out += self.held.add(t, kept)
         else:
-            out.append(Out("tracked", t, pose))
+            out.append(Out("tracked", t, kept))
         return out
 
     def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
@@ -230,6 +237,26 @@ class ICGTrackStage(TrackerStage):
             "the tracker stays at the last pose (0 = no limit)",
             min=0.0,
         ),
+        "attached_surface": Param(
+            bool,
+            True,
+            "learn the surface that moves with the probe (the hand holding it) while tracking well, and "
+            "track it too",
+        ),
+        "max_rotation_sigma_deg": Param(
+            float,
+            0.0,
+            "a pose whose rotation the motion filter is less sure of than this (posterior std, deg) goes to "
+            "raw but is released on tracked as missing (0 = release all)",
+            min=0.0,
+        ),
+    }
+
+    outputs = {
+        **TrackerStage.outputs,
+        "uncertainty": OutputPort(
+            Scalar, "posterior std of the pose's rotation about its least certain axis, degrees, per frame"
+        ),
     }
 
     def setup(self) -> None:
@@ -251,10 +278,12 @@ class ICGTrackStage(TrackerStage):
             accel_sigma_rot=float(np.radians(self.pv["accel_sigma_rot_dps2"])),
             accel_sigma_trans=float(self.pv["accel_sigma_trans"]),
             data_information_scale=float(self.pv["data_information_scale"]),
+            attached=bool(self.pv["attached_surface"]),
         )
         self.tracker: ICGTracker | None = None
         self.last_tracked_t: int | None = None
         self.rejected_steps = 0
+        self.sigma_deg = float("nan")
 
     def _ensure(self) -> ICGTracker:
         assert self.K is not None
@@ -266,6 +295,7 @@ class ICGTrackStage(TrackerStage):
 
     def track_frame(self, t: int, color: np.ndarray, depth: np.ndarray) -> Pose:
         tr = self._ensure()
+        self.sigma_deg = float("nan")
         if not tr.tracking:
             return Pose.missing()
         T_prev = None if tr.T is None else tr.T.copy()
@@ -273,6 +303,7 @@ class ICGTrackStage(TrackerStage):
         if self.last_tracked_t is not None:
             dt = min(max((t - self.last_tracked_t) * 1e-9, 1e-3), 0.5)
         res = tr.track(color, depth, dt)
+        self.sigma_deg = float(np.degrees(res.rotation_sigma))
         if not res.valid:
             return Pose.missing()
         max_speed = float(self.pv["max_rotation_speed_dps"])
@@ -288,6 +319,13 @@ class ICGTrackStage(TrackerStage):
                 return Pose.missing()
         self.last_tracked_t = t
         return Pose(res.T)
+
+    def frame_extras(self, t: int) -> tuple[list[Out], bool]:
+        if not np.isfinite(self.sigma_deg):
+            return [], False
+        limit = float(self.pv["max_rotation_sigma_deg"])
+        out = [Out("uncertainty", t, Scalar(self.sigma_deg, "rotation_sigma_deg"))]
+        return out, limit > 0 and self.sigma_deg > limit
 
     def reset_to(self, T: np.ndarray, color: np.ndarray | None, depth: np.ndarray | None) -> None:
         if self.K is None:

@@ -41,6 +41,7 @@ import dataclasses
 import numpy as np
 
 from mlrecon.geometry.transforms import se3_exp, skew, so3_log
+from mlrecon.track.attached import AttachedSurface
 from mlrecon.track.view_model import ViewModel
 
 
@@ -81,6 +82,10 @@ class ICGConfig:
     velocity_sigma_rot: float = 2.0
     velocity_sigma_trans: float = 0.1
     data_information_scale: float = 1.0
+    attached: bool = False
+    attached_sigma_m: float = 0.004
+    attached_learn_fraction: float = 0.6
+    attached_learn_sigma_rot: float = 0.052
     hist_bits: int = 4
     hist_learning_rate: float = 0.2
     min_valid_fraction: float = 0.3
@@ -99,6 +104,7 @@ class TrackResult:
     occluded_fraction: float
     n_depth: int
     n_region: int
+    rotation_sigma: float = float("nan")
 
 
 def _project(K: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -161,8 +167,11 @@ def depth_correspondences(
     return q, ok, occluded, seen
 
 
-def depth_system(p: np.ndarray, n: np.ndarray, q: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """Gauss-Newton normal equations of point-to-plane residuals ``r = n . (p - q)``.
+def depth_system(
+    p: np.ndarray, n: np.ndarray, q: np.ndarray, sigma: float, weights: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton normal equations of point-to-plane residuals ``r = n . (p - q)``, each weighted by
+    ``weights`` (N,) (default 1) over ``sigma**2``.
 
     For the left perturbation ``p <- p + rho + omega x p`` (with ``n`` rotating along), ``dr/drho = n`` and
     ``dr/domega = q x n``.
@@ -176,8 +185,9 @@ def depth_system(p: np.ndarray, n: np.ndarray, q: np.ndarray, sigma: float) -> t
     """
     r = np.sum(n * (p - q), axis=1)
     J = np.hstack([n, np.cross(q, n)])
-    w = 1.0 / sigma**2
-    return w * (J.T @ J), w * (J.T @ r)
+    w = np.full(len(p), 1.0 / sigma**2) if weights is None else np.asarray(weights, float) / sigma**2
+    Jw = J * w[:, None]
+    return Jw.T @ J, Jw.T @ r
 
 
 def projection_jacobian(K: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -369,6 +379,10 @@ class ICGTracker:
         self.T: np.ndarray | None = None
         self.velocity = np.zeros(6)
         self.P = self._initial_covariance()
+        self.attached: AttachedSurface | None = None
+        if self.cfg.attached:
+            sp = view_model.surface_points.reshape(-1, 3)
+            self.attached = AttachedSurface(sp[:: max(len(sp) // 20000, 1)])
 
     def _initial_covariance(self) -> np.ndarray:
         """(12, 12) covariance of the filter state (pose deviation, velocity) after a reset."""
@@ -460,6 +474,28 @@ class ICGTracker:
             ok[idx[~informative]] = False
         return c, e, mean, var, ok, int(np.sum(ok))
 
+    def _attached_correspondences(
+        self,
+        attached: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+        T: np.ndarray,
+        depth: np.ndarray,
+        radius: float,
+    ) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray, np.ndarray]:
+        """Depth correspondences at pose ``T`` of the attached surface (``AttachedSurface.points()``):
+        (points, normals) in the model frame (M, 3) each, the measured camera-frame points (M, 3) and the
+        points' weights (M,)."""
+        assert attached is not None
+        pm, nm, w = attached
+        empty = np.zeros((0, 3))
+        if len(pm) == 0:
+            return (empty, empty), empty, np.zeros(0)
+        R, t = T[:3, :3], T[:3, 3]
+        pc, nc = pm @ R.T + t, nm @ R.T
+        facing = np.sum(nc * pc, axis=1) < 0.0
+        q, ok, _, _ = depth_correspondences(pc, nc, depth, self.K, radius, self.cfg.occlusion_m)
+        ok &= facing
+        return (pm[ok], nm[ok]), q[ok], w[ok]
+
     def _predict(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Constant-velocity prediction over ``dt`` seconds: pose (4, 4), its information (6, 6) and the
         predicted state covariance (12, 12)."""
@@ -523,6 +559,7 @@ class ICGTracker:
             T_pred, prior, P_pred = self.T.copy(), np.zeros((6, 6)), np.zeros((12, 12))
         T = T_pred.copy()
         H_data = np.zeros((6, 6))
+        attached_pts = self.attached.points() if self.attached is not None else None
         for k in range(cfg.n_passes):
             radius = cfg.depth_radii_m[min(k, len(cfg.depth_radii_m) - 1)]
             scale = cfg.region_scales_px[min(k, len(cfg.region_scales_px) - 1)]
@@ -535,6 +572,13 @@ class ICGTracker:
             Tinv_R, Tinv_t = T[:3, :3].T, -T[:3, :3].T @ T[:3, 3]
             sp_m, sn_m = sp[ok] @ Tinv_R.T + Tinv_t, sn[ok] @ Tinv_R.T
             q_ok = q[ok]
+            w_d = np.ones(len(q_ok))
+            if self.attached is not None:
+                (a_p, a_n), a_q, aw = self._attached_correspondences(attached_pts, T, depth, radius)
+                sp_m, sn_m = np.vstack([sp_m, a_p]), np.vstack([sn_m, a_n])
+                q_ok = np.vstack([q_ok, a_q])
+                w_d = np.concatenate([w_d, aw * (cfg.depth_sigma_m / cfg.attached_sigma_m) ** 2])
+                n_d = len(q_ok)
             if use_region:
                 cp_m = cp[rok] @ Tinv_R.T + Tinv_t
                 c0r, e0r, mur = c0[rok], e0[rok], mu[rok]
@@ -546,7 +590,7 @@ class ICGTracker:
                 if n_d:
                     p = sp_m @ R.T + t
                     n = sn_m @ R.T
-                    Hd, gd = depth_system(p, n, q_ok, cfg.depth_sigma_m)
+                    Hd, gd = depth_system(p, n, q_ok, cfg.depth_sigma_m, w_d)
                     H += Hd
                     g += gd
                 if use_region and n_r:
@@ -583,12 +627,23 @@ class ICGTracker:
             and n_ok >= cfg.min_valid_points
             and n_ok >= cfg.min_support_fraction * n_pts
         )
+        sigma_rot = float("nan")
         if valid:
             if cfg.motion_filter:
                 self._correct(T, T_pred, P_pred, H_data, dt)
+                sigma_rot = self.rotation_sigma()
             self.T = T
+            if self.attached is not None and frac >= cfg.attached_learn_fraction:
+                if not sigma_rot > cfg.attached_learn_sigma_rot:  # nan (no filter) learns too
+                    self.attached.update(T, depth, self.K, dt)
             if cfg.use_region:
                 self._update_histograms(color, cfg.hist_learning_rate)
         else:
             self.T = None
-        return TrackResult(T, valid, frac, occ_frac, n_d, n_r)
+        return TrackResult(T, valid, frac, occ_frac, n_d, n_r, sigma_rot)
+
+    def rotation_sigma(self) -> float:
+        """Posterior standard deviation of the pose's rotation along its least certain axis, radians
+        (the motion filter's covariance after the last frame; the probe's long axis when only a round part
+        of it is visible)."""
+        return float(np.sqrt(max(np.linalg.eigvalsh(self.P[3:6, 3:6])[-1], 0.0)))

@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scipy import ndimage
 
 from mlrecon.geometry.transforms import invert, look_at, make_T, so3_exp
 from mlrecon.render.mesh import Mesh, make_box, make_linear_probe
@@ -98,3 +99,29 @@ class TestScene:
             self.probe_pose_W(length_m * si, 0.01 * np.sin(3 * si), np.array([0.1 * si, 0.15, 0.05 * si]))
             for si in s
         ]
+
+
+def cover_probe(
+    f: Frame, K: np.ndarray, fraction: float, start: float = 0.0, rim: int = 4
+) -> tuple[Frame, float]:
+    """The frame with a band of the probe's pixels across its axis (and a 4-pixel rim) hidden behind a
+    skin-coloured occluder 2 cm in front of the probe (a hand): ``fraction`` of the pixels, beginning
+    ``start`` (a fraction of the pixels) from the handle's end; and the probe's visible fraction."""
+    vv, uu = np.nonzero(f.mask)
+    o = f.T_C_P[:3, 3]
+    a = o - 0.1 * f.T_C_P[:3, 2]  # towards the handle
+
+    def px(p: np.ndarray) -> np.ndarray:
+        return np.array([K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2]])
+
+    axis = (px(a) - px(o)) / np.linalg.norm(px(a) - px(o))
+    s = (uu - px(o)[0]) * axis[0] + (vv - px(o)[1]) * axis[1]
+    hide = np.zeros_like(f.mask)
+    top = (s >= np.quantile(s, max(1.0 - fraction - start, 0.0))) & (s <= np.quantile(s, 1.0 - start))
+    hide[vv[top], uu[top]] = True
+    hide = ndimage.binary_dilation(hide, iterations=rim) & ndimage.binary_dilation(f.mask, iterations=rim)
+    z = float(np.median(f.depth[f.mask]))
+    color, depth = f.color.copy(), f.depth.copy()
+    color[hide] = (214, 160, 128)
+    depth[hide] = np.minimum(np.where(f.mask[hide], f.depth[hide], z), z) - 0.02
+    return Frame(color, depth, f.mask & ~hide, f.T_C_P), float((f.mask & ~hide).sum() / f.mask.sum())

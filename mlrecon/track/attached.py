@@ -1,0 +1,211 @@
+"""The surface that moves with the tracked object: the hand holding the probe, learned from depth.
+
+A sonographer's hand covers much of the probe, often the part whose shape fixes the probe's turn about its
+long axis. The hand itself is not round, and over seconds it holds the probe rigidly. So while the probe is
+tracked well, the measured depth points near the probe (but not on it) are carried into the model frame and
+accumulated in a voxel grid there. What moves with the probe (the hand) keeps landing in the same voxels and
+builds up weight; what does not (the phantom, the table, an occluding sheet) slides through the grid and
+fades; a voxel that the camera sees through (a measurement well behind it) is cleared. The voxels with
+enough weight are extra depth-term points for the tracker (:mod:`mlrecon.track.icg`), with the mean of the
+measured normals.
+
+Everything is in the model frame {M} (the probe frame {P}: z out of the transducer face, handle towards -z),
+metres. Points in front of ``face_clearance_m`` above the face (the skin around the probe) are never
+learned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy import ndimage
+
+DISTANCE_GRID_M = 0.0015
+
+
+@dataclasses.dataclass
+class AttachedConfig:
+    """Settings of :class:`AttachedSurface` (metres, seconds).
+
+    ``voxel_m`` grid size; points between ``surface_clearance_m`` and ``margin_m`` from the model's surface
+    and at ``z < -face_clearance_m`` are learned; the weight of a voxel halves every ``half_life_s`` and a
+    voxel is attached once its weight reaches ``min_weight`` (about that many frames in a row); a voxel seen
+    through by more than ``free_space_m`` loses ``free_space_factor`` of its weight; ``stride`` is the pixel
+    step of the depth sampled; at most ``max_points`` are handed to the tracker.
+    """
+
+    voxel_m: float = 0.003
+    margin_m: float = 0.03
+    surface_clearance_m: float = 0.005
+    face_clearance_m: float = 0.02
+    half_life_s: float = 2.0
+    min_weight: float = 15.0
+    free_space_m: float = 0.006
+    free_space_factor: float = 0.5
+    stride: int = 3
+    max_points: int = 300
+
+
+class AttachedSurface:
+    """Voxel model, in the object's frame, of the surface that moves rigidly with it.
+
+    Parameters
+    ----------
+    model_points : ndarray
+        (N, 3) points on the object's own surface, model frame, metres (to tell the object from what is
+        attached to it).
+    config : AttachedConfig, optional
+    """
+
+    def __init__(self, model_points: np.ndarray, config: AttachedConfig | None = None) -> None:
+        self.cfg = config or AttachedConfig()
+        pts = np.asarray(model_points, float).reshape(-1, 3)
+        self.lo = pts.min(axis=0) - self.cfg.margin_m
+        self.hi = pts.max(axis=0) + self.cfg.margin_m
+        # distance to the object's surface on a fine grid, looked up per point (a k-d tree query per frame
+        # costs more than the tracker itself)
+        h = DISTANCE_GRID_M
+        dshape = np.ceil((self.hi - self.lo) / h).astype(int) + 1
+        occ = np.ones(tuple(dshape), bool)
+        ijk = np.clip(np.floor((pts - self.lo) / h).astype(int), 0, dshape - 1)
+        occ[tuple(ijk.T)] = False
+        self.distance = ndimage.distance_transform_edt(occ, sampling=h).astype(np.float32)
+        self.shape = np.ceil((self.hi - self.lo) / self.cfg.voxel_m).astype(int) + 1
+        n = int(np.prod(self.shape))
+        self.weight = np.zeros(n)
+        self.sum_p = np.zeros((n, 3))
+        self.sum_n = np.zeros((n, 3))
+
+    def clear(self) -> None:
+        """Forget everything learned."""
+        self.weight[:] = 0.0
+        self.sum_p[:] = 0.0
+        self.sum_n[:] = 0.0
+
+    def _voxel(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ijk = np.floor((p - self.lo) / self.cfg.voxel_m).astype(np.int64)
+        ok = np.all((ijk >= 0) & (ijk < self.shape), axis=1)
+        flat = np.ravel_multi_index(tuple(ijk[ok].T), tuple(self.shape)) if np.any(ok) else np.zeros(0, int)
+        return flat, ok
+
+    def update(self, T_C_M: np.ndarray, depth: np.ndarray, K: np.ndarray, dt: float) -> None:
+        """Learn from one frame whose pose ``T_C_M`` (4, 4) is trusted.
+
+        Parameters
+        ----------
+        T_C_M : ndarray
+            (4, 4) object pose in the camera frame.
+        depth : ndarray
+            (H, W) metres, 0 = no data.
+        K : ndarray
+            (3, 3) intrinsics.
+        dt : float
+            Seconds since the previous update (for the decay).
+        """
+        c = self.cfg
+        f = 0.5 ** (max(dt, 0.0) / c.half_life_s)
+        self.weight *= f
+        self.sum_p *= f
+        self.sum_n *= f
+        self._carve(T_C_M, depth, K)
+        pc, nc = self._measured_points(T_C_M, depth, K)
+        if len(pc) == 0:
+            return
+        R, t = T_C_M[:3, :3], T_C_M[:3, 3]
+        pm = (pc - t) @ R
+        nm = nc @ R
+        keep = np.all((pm >= self.lo) & (pm < self.hi), axis=1) & (pm[:, 2] < -c.face_clearance_m)
+        pm, nm = pm[keep], nm[keep]
+        ijk = np.floor((pm - self.lo) / DISTANCE_GRID_M).astype(int)
+        ijk = np.minimum(ijk, np.array(self.distance.shape) - 1)
+        d = self.distance[tuple(ijk.T)]
+        keep = (d > c.surface_clearance_m) & (d <= c.margin_m)
+        pm, nm = pm[keep], nm[keep]
+        flat, ok = self._voxel(pm)
+        if len(flat) == 0:
+            return
+        # one vote per voxel and frame, whatever the number of pixels in it
+        v, first = np.unique(flat, return_index=True)
+        self.weight[v] += 1.0
+        self.sum_p[v] += pm[ok][first]
+        self.sum_n[v] += nm[ok][first]
+
+    def _measured_points(
+        self, T_C_M: np.ndarray, depth: np.ndarray, K: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame points (N, 3) and unit normals (N, 3, facing the camera) of the depth pixels in the
+        image box of the model's bounds, every ``stride`` pixels."""
+        H, W = depth.shape
+        corners = np.array(np.meshgrid(*zip(self.lo, self.hi, strict=True))).reshape(3, -1).T
+        cc = corners @ T_C_M[:3, :3].T + T_C_M[:3, 3]
+        if np.any(cc[:, 2] <= 1e-3):
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        u = K[0, 0] * cc[:, 0] / cc[:, 2] + K[0, 2]
+        v = K[1, 1] * cc[:, 1] / cc[:, 2] + K[1, 2]
+        s = max(int(self.cfg.stride), 1)
+        u0, u1 = max(int(u.min()), 1), min(int(np.ceil(u.max())), W - 2)
+        v0, v1 = max(int(v.min()), 1), min(int(np.ceil(v.max())), H - 2)
+        if u1 <= u0 or v1 <= v0:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        vv, uu = np.mgrid[v0:v1:s, u0:u1:s]
+        z = depth[vv, uu]
+        zr, zl = depth[vv, uu + 1], depth[vv, uu - 1]
+        zd, zu = depth[vv + 1, uu], depth[vv - 1, uu]
+        ok = (z > 0) & (zr > 0) & (zl > 0) & (zd > 0) & (zu > 0)
+        # a depth edge is not a surface
+        ok &= (np.abs(zr - zl) < 0.02 * z) & (np.abs(zd - zu) < 0.02 * z)
+        if not np.any(ok):
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        uu, vv = uu[ok].astype(float), vv[ok].astype(float)
+        z, zr, zl, zd, zu = z[ok], zr[ok], zl[ok], zd[ok], zu[ok]
+
+        def back(u_: np.ndarray, v_: np.ndarray, z_: np.ndarray) -> np.ndarray:
+            return np.column_stack([(u_ - K[0, 2]) / K[0, 0] * z_, (v_ - K[1, 2]) / K[1, 1] * z_, z_])
+
+        p = back(uu, vv, z)
+        du = back(uu + 1, vv, zr) - back(uu - 1, vv, zl)
+        dv = back(uu, vv + 1, zd) - back(uu, vv - 1, zu)
+        n = np.cross(du, dv)
+        n /= np.maximum(np.linalg.norm(n, axis=1), 1e-12)[:, None]
+        n[np.sum(n * p, axis=1) > 0] *= -1.0
+        return p, n
+
+    def _carve(self, T_C_M: np.ndarray, depth: np.ndarray, K: np.ndarray) -> None:
+        """Weaken the voxels the camera sees through (a measurement well behind them)."""
+        idx = np.flatnonzero(self.weight > 1.0)
+        if len(idx) == 0:
+            return
+        pm = self.sum_p[idx] / self.weight[idx, None]
+        pc = pm @ T_C_M[:3, :3].T + T_C_M[:3, 3]
+        H, W = depth.shape
+        front = pc[:, 2] > 1e-3
+        u = np.full(len(pc), -1)
+        v = np.full(len(pc), -1)
+        u[front] = np.rint(K[0, 0] * pc[front, 0] / pc[front, 2] + K[0, 2]).astype(int)
+        v[front] = np.rint(K[1, 1] * pc[front, 1] / pc[front, 2] + K[1, 2]).astype(int)
+        inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        zm = np.zeros(len(pc))
+        zm[inside] = depth[v[inside], u[inside]]
+        through = inside & (zm > 0) & (zm > pc[:, 2] + self.cfg.free_space_m)
+        f = self.cfg.free_space_factor
+        self.weight[idx[through]] *= f
+        self.sum_p[idx[through]] *= f
+        self.sum_n[idx[through]] *= f
+
+    def points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The attached surface: points (N, 3), unit normals (N, 3), model frame, and weights (N,) in
+        (0, 1] (1 at twice ``min_weight``); at most ``max_points``, the heaviest first."""
+        c = self.cfg
+        idx = np.flatnonzero(self.weight >= c.min_weight)
+        if len(idx) == 0:
+            return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+        if len(idx) > c.max_points:
+            idx = idx[np.argsort(-self.weight[idx])[: c.max_points]]
+        p = self.sum_p[idx] / self.weight[idx, None]
+        n = self.sum_n[idx] / self.weight[idx, None]
+        nn = np.linalg.norm(n, axis=1)
+        good = nn > 0.5  # normals that agree from frame to frame
+        n = n[good] / nn[good, None]
+        w = np.minimum(self.weight[idx[good]] / (2.0 * c.min_weight), 1.0)
+        return p[good], n, w

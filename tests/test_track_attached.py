@@ -1,0 +1,113 @@
+"""The attached surface (the hand that moves with the probe): what it learns, what it refuses, and that the
+tracker holds on to it."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mlrecon.geometry.transforms import make_T, rotation_angle, so3_exp
+from mlrecon.render.mesh import make_box
+from mlrecon.track.attached import AttachedConfig, AttachedSurface
+from mlrecon.track.icg import ICGConfig, ICGTracker
+from mlrecon.track.testscene import TestScene, cover_probe
+
+
+def _box_distance(p: np.ndarray, center: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Unsigned distance (N,) of points to the surface of an axis-aligned box."""
+    q = np.abs(p - center) - 0.5 * size
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    inside = np.minimum(np.max(q, axis=1), 0.0)
+    return outside + np.abs(inside)
+
+
+def _surface(sc: TestScene) -> AttachedSurface:
+    probe = sc.probe.vertices
+    rng = np.random.default_rng(0)
+    # dense samples of the probe surface: triangle points
+    tri = sc.probe.vertices[sc.probe.faces]
+    a, b = rng.random((2, len(tri) * 40, 1))
+    k = np.repeat(np.arange(len(tri)), 40)
+    flip = (a + b) > 1
+    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
+    pts = tri[k, 0] + a * (tri[k, 1] - tri[k, 0]) + b * (tri[k, 2] - tri[k, 0])
+    assert len(pts) > len(probe)
+    return AttachedSurface(pts)
+
+
+def test_learns_the_hand_and_not_the_phantom() -> None:
+    rng = np.random.default_rng(1)
+    sc = TestScene()
+    att = _surface(sc)
+    poses = sc.sweep(40, rng, length_m=0.10)
+    for T in poses:
+        f = sc.render(T, rng)
+        att.update(f.T_C_P, f.depth, sc.K, dt=1.0 / 30.0)
+    p, n, w = att.points()
+    assert len(p) > 50
+    assert np.all((w > 0) & (w <= 1))
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    # every learned point is on the hand box (model frame), none on the phantom or the table
+    hand_c = 0.5 * (sc.hand.vertices.min(axis=0) + sc.hand.vertices.max(axis=0))
+    hand_s = sc.hand.vertices.max(axis=0) - sc.hand.vertices.min(axis=0)
+    d = _box_distance(p, hand_c, hand_s)
+    assert np.percentile(d, 95) < 0.003
+
+
+def test_a_still_probe_learns_nothing_in_front_of_its_face_and_free_space_is_cleared() -> None:
+    rng = np.random.default_rng(2)
+    sc = TestScene(hand=False)
+    att = _surface(sc)
+    T = sc.probe_pose_W(0.0, 0.0)
+    for _ in range(30):
+        f = sc.render(T, rng)
+        att.update(f.T_C_P, f.depth, sc.K, dt=1.0 / 30.0)
+    p, _, _ = att.points()
+    # the phantom top around a still probe would stay in the same voxels: it is in front of the face plane
+    assert len(p) == 0 or np.all(p[:, 2] < -AttachedConfig().face_clearance_m)
+    # a block held beside the handle for a second is learned, then seen through once it is gone
+    block = make_box((0.03, 0.03, 0.03), (0.045, 0.0, -0.08))
+    sc2 = TestScene(hand=False)
+    sc2.hand, sc2.with_hand = block, True
+    for _ in range(30):
+        f = sc2.render(T, rng)
+        att.update(f.T_C_P, f.depth, sc.K, dt=1.0 / 30.0)
+    n_learned = len(att.points()[0])
+    assert n_learned > 10
+    for _ in range(3):
+        f = sc.render(T, rng)
+        att.update(f.T_C_P, f.depth, sc.K, dt=1.0 / 30.0)
+    assert len(att.points()[0]) < 0.2 * n_learned
+
+
+def test_the_hand_holds_the_turn_about_the_axis_when_the_head_is_hidden(probe_vm) -> None:  # type: ignore[no-untyped-def]
+    """The hand is learned during a short sweep; then the probe turns about its axis at 60 deg/s while
+    the head (the part whose shape shows the turn best) is hidden and the hand stays in view: with the
+    attached surface the turn is followed within about a degree, without it several degrees are lost."""
+    rng = np.random.default_rng(3)
+    sc = TestScene()
+    learn = sc.sweep(30, rng, length_m=0.03)
+    turn = [
+        learn[-1] @ make_T(so3_exp(np.array([0.0, 0.0, np.radians(2.0 * k)])), np.zeros(3))
+        for k in range(1, 21)
+    ]
+    worst = {}
+    for attached in (False, True):
+        cfg = ICGConfig(motion_filter=True, min_support_fraction=0.08, occlusion_m=0.01, attached=attached)
+        tr = ICGTracker(probe_vm, sc.K, cfg)
+        f0 = sc.render(learn[0], rng)
+        tr.reset(f0.T_C_P, f0.color)
+        for T in learn[1:]:
+            f = sc.render(T, rng)
+            assert tr.track(f.color, f.depth).valid
+        if attached:
+            assert tr.attached is not None and len(tr.attached.points()[0]) > 100
+        err = []
+        for T in turn:
+            f, vis = cover_probe(sc.render(T, rng), sc.K, 0.6, start=0.4, rim=1)
+            assert vis < 0.5
+            r = tr.track(f.color, f.depth)
+            assert r.valid
+            err.append(float(np.degrees(rotation_angle(r.T[:3, :3].T @ f.T_C_P[:3, :3]))))
+        worst[attached] = max(err)
+    assert worst[True] < 2.0
+    assert worst[False] > 2.0 * worst[True]
