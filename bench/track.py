@@ -26,8 +26,10 @@ Options (``-o KEY=VALUE``):
 
 Other options: ``seconds``, ``seeds``, ``trials``, ``first_seed`` (default 100: seeds unlike the tests'),
 ``resolution`` (default 640x480), ``alarm_mm`` / ``alarm_deg`` (5, 5: a right pose), ``keep=DIR`` (keep the
-recordings there), ``recordings=DIR`` (accuracy: use ``DIR/<mode>_<seed>.mcap`` where it exists instead of
-simulating again).
+recordings there), ``recordings=DIR`` (use ``DIR/<mode>_<seed>.mcap`` (accuracy) or
+``DIR/fault_<fault>_<seed>.mcap`` (recovery) where it exists instead of simulating again), ``only=S1,S2``
+(recovery: run only the trials of these seeds), ``prior=1`` (accuracy, recovery: wire
+``/probe/pose/raw`` into ``reinit.global``'s optional ``pose`` port where the pipeline does not).
 """
 
 from __future__ import annotations
@@ -62,12 +64,30 @@ def simulate(out: Path, mode: str, seed: int, seconds: float, resolution: str, f
     return out
 
 
-def run_chain(rec: Path, out: Path, workdir: Path) -> Path:
+def chain_yaml(wire_prior: bool = False) -> str:
+    """The chain's graph: ``CHAIN_YAML``, with ``wire_prior`` also feeding the tracker's raw poses to
+    ``reinit.global``'s optional ``pose`` port (its trusted prior for the 180-degree twin), a wiring that
+    the default pipeline.yaml may lack."""
+    if not wire_prior:
+        return CHAIN_YAML
+    import yaml
+
+    graph = yaml.safe_load(CHAIN_YAML)
+    for st in graph["stages"]:
+        if st["uses"] == "reinit.global":
+            st["inputs"].setdefault("pose", "/probe/pose/raw")
+    return str(yaml.safe_dump(graph, sort_keys=False))
+
+
+def run_chain(rec: Path, out: Path, workdir: Path, wire_prior: bool = False) -> Path:
     yaml = workdir / "chain.yaml"
-    if not yaml.exists():
-        yaml.write_text(CHAIN_YAML)
+    yaml.write_text(chain_yaml(wire_prior))
     _mlrecon("run", str(yaml), "--input", str(rec), "--output", str(out))
     return out
+
+
+def _flag(opts: dict[str, Any], key: str) -> bool:
+    return str(opts.get(key, "")).lower() in ("1", "true", "yes", "on")
 
 
 def _poses(path: Path, channel: str) -> Any:
@@ -278,7 +298,7 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
                     seconds,
                     str(opts.get("resolution", "640x480")),
                 )
-            res = run_chain(rec, workdir / f"{mode}_{seed}.out.mcap", workdir)
+            res = run_chain(rec, workdir / f"{mode}_{seed}.out.mcap", workdir, _flag(opts, "prior"))
             m = pose_metrics(_poses(res, "/probe/pose/tracked"), _poses(rec, "/truth/probe_pose"))
             checks = _checks(res)
             first_valid = next((t for t, c in checks if c.valid and not c.diverged), None)
@@ -328,19 +348,27 @@ def _recovery(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
     trials = int(opts.get("trials", 3 if opts.get("quick") else 10))
     seconds = float(opts.get("seconds", 8 if opts.get("quick") else 10))
     first = int(opts.get("first_seed", 100))
+    only = {int(s) for s in str(opts["only"]).split(",") if s} if opts.get("only") else None
     results = []
     for k in range(trials):
         fault = faults[k % len(faults)]
         seed = first + k
-        rec = simulate(
-            workdir / f"fault_{k}.mcap",
-            "linear",
-            seed,
-            seconds,
-            str(opts.get("resolution", "640x480")),
-            fault,
-        )
-        res = run_chain(rec, workdir / f"fault_{k}.out.mcap", workdir)
+        if only is not None and seed not in only:
+            continue
+        name = f"fault_{fault}_{seed}"
+        given = Path(str(opts["recordings"])) / f"{name}.mcap" if opts.get("recordings") else None
+        if given is not None and given.is_file():
+            rec = given  # re-run the chain on a recording simulated before
+        else:
+            rec = simulate(
+                workdir / f"{name}.mcap",
+                "linear",
+                seed,
+                seconds,
+                str(opts.get("resolution", "640x480")),
+                fault,
+            )
+        res = run_chain(rec, workdir / f"{name}.out.mcap", workdir, _flag(opts, "prior"))
         events = json.loads(read_metadata(rec)["scene"].get("fault_events", "[]"))
         vis = [(t, float(p.value)) for _c, t, p in read(rec, ["/truth/probe_visibility"])]
         est, truth = _poses(res, "/probe/pose/tracked"), _poses(rec, "/truth/probe_pose")
@@ -378,7 +406,8 @@ def _recovery(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
                 }
             )
         if not opts.get("keep"):
-            rec.unlink(missing_ok=True)
+            if rec != given:
+                rec.unlink(missing_ok=True)
             res.unlink(missing_ok=True)
     return {
         "trials": trials,

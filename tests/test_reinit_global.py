@@ -223,3 +223,95 @@ def test_twin_pixels_and_the_twin_decision() -> None:
     assert not twin_decided(res(0.05, (60, 50)), 0.1, 10)  # too close to call
     assert not twin_decided(res(0.3, (60, 5)), 0.1, 10)  # the ridge is under the hand
     assert twin_decided(res(float("nan"), (3, 0)), 0.1, 10)  # a symmetric mesh: nothing to decide
+
+
+def test_twin_by_prior() -> None:
+    from mlrecon.geometry.transforms import make_T, so3_exp
+    from mlrecon.stages.reinit import FLIP, twin_by_prior
+
+    T = make_T(so3_exp(np.array([0.1, 0.2, 0.3])), np.array([0.0, 0.0, 0.5]))
+    turned = T @ make_T(so3_exp(np.radians([10.0, 0.0, 30.0])), np.zeros(3))
+    assert twin_by_prior(T, turned, 60.0) is True
+    assert twin_by_prior(T @ FLIP, turned, 60.0) is False
+    # the prior is 90 degrees from both: neither continues it
+    side = T @ make_T(so3_exp(np.radians([0.0, 0.0, 90.0])), np.zeros(3))
+    assert twin_by_prior(T, side, 60.0) is None
+
+
+def _stage_with_frame(
+    cache: Path, times_s: tuple[float, ...] = (1.0, 2.0, 5.0)
+) -> tuple[GlobalReinit, np.ndarray]:
+    p = {k: v.default for k, v in GlobalReinit.params.items()}
+    st = GlobalReinit(p, StageContext("reinit", np.random.default_rng(0), cache_dir=cache))
+    st.setup()
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.1, 0.2, 0.3])), np.random.default_rng(0))
+    st.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
+    for t in (int(round(x * 1e9)) for x in times_s):
+        st.process("color", t, Image(f.color, "rgb8"))
+        st.process("depth", t, Image(f.depth, "32FC1"))
+        st.process("mask", t, Image(f.mask.astype(np.uint8) * 255, "mono8"))
+    return st, f.T_C_P
+
+
+def test_an_undecided_twin_is_decided_by_the_last_trusted_pose(
+    cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # the frame cannot tell the pose from its twin (the differing pixels are under the hand): the raw pose
+    # of the last consistent check, if recent, decides; without it, or too old, no pose
+    import mlrecon.stages.reinit as reinit
+    from mlrecon.stages.detect import TWIN_REASON
+    from mlrecon.stages.reinit import FLIP
+    from mlrecon.track.global_search import SearchResult
+
+    st, T_true = _stage_with_frame(cache)
+    undecided = SearchResult(T_true @ FLIP, 0.8, 0.9, 0.9, 1, 0.0, 0.3, (60, 3))
+    monkeypatch.setattr(reinit, "global_search", lambda *a, **k: undecided)
+    div = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True, True, "tracker has no pose")
+    ok = DivergenceCheck(np.zeros(3), np.zeros(3), 0.01, 0.1, False, True, "consistent")
+    assert not list(st.process("divergence", int(2e9), div))[0].payload.valid  # no prior yet
+    st.process("pose", int(1e9), Pose(T_true))
+    st.process("divergence", int(1e9), ok)  # the tracker was right at 1 s
+    out = list(st.process("divergence", int(2e9), div))[0].payload
+    assert out.valid and np.allclose(out.T, T_true, atol=1e-9) and st.last_reason == "twin by the prior"
+    assert not list(st.process("divergence", int(5e9), div))[0].payload.valid  # 4 s old: too old
+    # a decided twin test against a recent prior: no pose
+    decided = SearchResult(T_true @ FLIP, 0.8, 0.9, 0.9, 1, 0.0, 0.3, (60, 50))
+    monkeypatch.setattr(reinit, "global_search", lambda *a, **k: decided)
+    assert not list(st.process("divergence", int(2e9), div))[0].payload.valid
+    assert st.last_reason == "twin against the prior"
+    # the detector found the tracked pose to be the twin: the prior is dropped
+    st.process(
+        "divergence", int(2e9), DivergenceCheck(np.zeros(3), np.zeros(3), 0.0, 0.1, True, True, TWIN_REASON)
+    )
+    assert st.trusted is None
+
+
+def test_a_close_rival_is_overruled_by_the_previous_search(
+    cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # one frame does not decide (a rival within min_margin): when the search of the previous check, 1/3 s
+    # before, found the same pose, the two frames together do; a different pose, or a search too long ago,
+    # does not
+    import mlrecon.stages.reinit as reinit
+    from mlrecon.geometry.transforms import make_T, so3_exp
+    from mlrecon.track.global_search import SearchResult
+
+    st, T_true = _stage_with_frame(cache, (1.0, 1.33, 1.67, 5.0))
+    div = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True, True, "tracker has no pose")
+    near = T_true @ make_T(so3_exp(np.radians([0.0, 0.0, 8.0])), np.array([0.004, 0.0, 0.0]))
+    far = T_true @ make_T(so3_exp(np.radians([0.0, 0.0, 40.0])), np.zeros(3))
+
+    def answer(T: np.ndarray) -> None:
+        res = SearchResult(T, 0.8, 0.9, 0.9, 1, 0.78, 0.3, (60, 50))
+        monkeypatch.setattr(reinit, "global_search", lambda *a, **k: res)
+
+    answer(near)
+    assert not list(st.process("divergence", int(1e9), div))[0].payload.valid  # alone: too close to call
+    answer(T_true)
+    out = list(st.process("divergence", int(1.33e9), div))[0].payload
+    assert out.valid and st.last_reason == "rival, but the previous search agrees"
+    answer(far)
+    assert not list(st.process("divergence", int(1.67e9), div))[0].payload.valid  # disagrees with T_true
+    answer(far)
+    assert not list(st.process("divergence", int(5e9), div))[0].payload.valid  # 3 s after: too long ago

@@ -48,7 +48,8 @@ class SearchResult:
     (0 if none): a rival within a few hundredths of ``score`` means the frame does not decide the pose;
     ``twin_margin``: how much more the twin costs than ``T`` in the twin test (NaN without it), and
     ``twin_pixels``: (all, visible) pixels telling ``T`` from its twin
-    (:func:`~mlrecon.track.twin.twin_pixels`)."""
+    (:func:`~mlrecon.track.twin.twin_pixels`); ``tried``: every refined pose as (score, (4, 4) pose), in
+    the order tried."""
 
     T: np.ndarray | None
     score: float
@@ -58,6 +59,7 @@ class SearchResult:
     rival_score: float = 0.0
     twin_margin: float = float("nan")
     twin_pixels: tuple[int, int] = (0, 0)
+    tried: list[tuple[float, np.ndarray]] = dataclasses.field(default_factory=list)
 
 
 def _rot_a_to_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -437,6 +439,7 @@ def global_search(
             refine_and_score(T_best @ make_T(so3_exp(np.array([0.0, 0.0, np.radians(a)])), np.zeros(3)))
     if best.T is not None:
         best.rival_score = rival_score(best.T, tried)
+    best.tried = tried
     if best.T is not None and twin_check:
         # the whole-image score hardly tells the best pose from its 180-degree twin: let the pixels where
         # the two differ (the probe's asymmetric parts) decide
@@ -444,7 +447,7 @@ def global_search(
         cost, cost_twin, n = twin_costs(mesh, best.T, T_twin, m, depth, K, color)
         if n > 0 and cost_twin < cost:
             score, iou, ds = render_score(mesh, T_twin, m, depth, K, color=color)
-            best = SearchResult(T_twin, score, iou, ds, len(R), best.rival_score)
+            best = SearchResult(T_twin, score, iou, ds, len(R), best.rival_score, tried=tried)
         best.twin_margin = abs(cost_twin - cost)
         T_fin = best.T
         assert T_fin is not None
