@@ -243,6 +243,12 @@ class ICGTrackStage(TrackerStage):
             "learn the surface that moves with the probe (the hand holding it) while tracking well, and "
             "track it too",
         ),
+        "attached_sigma_m": Param(
+            float, 0.004, "depth noise assumed for the attached surface's points, metres", min=1e-5
+        ),
+        "attached_settle_s": Param(
+            float, 0.0, "learn the attached surface only this long after a (re-)initialisation, s", min=0.0
+        ),
         "max_rotation_sigma_deg": Param(
             float,
             0.0,
@@ -279,6 +285,8 @@ class ICGTrackStage(TrackerStage):
             accel_sigma_trans=float(self.pv["accel_sigma_trans"]),
             data_information_scale=float(self.pv["data_information_scale"]),
             attached=bool(self.pv["attached_surface"]),
+            attached_sigma_m=float(self.pv["attached_sigma_m"]),
+            attached_settle_s=float(self.pv["attached_settle_s"]),
         )
         self.tracker: ICGTracker | None = None
         self.last_tracked_t: int | None = None

@@ -29,8 +29,9 @@ class AttachedConfig:
     """Settings of :class:`AttachedSurface` (metres, seconds).
 
     ``voxel_m`` grid size; points between ``surface_clearance_m`` and ``margin_m`` from the model's surface
-    and at ``z < -face_clearance_m`` are learned; the weight of a voxel halves every ``half_life_s`` and a
-    voxel is attached once its weight reaches ``min_weight`` (about that many frames in a row); a voxel seen
+    and at ``z < -face_clearance_m`` are learned; the weight of a voxel halves every ``half_life_s`` of
+    learning (no decay while the tracker does not learn, so the hand is remembered through an occlusion)
+    and a voxel is attached once its weight reaches ``min_weight`` (about that many frames in a row); a voxel seen
     through by more than ``free_space_m`` loses ``free_space_factor`` of its weight; ``stride`` is the pixel
     step of the depth sampled; at most ``max_points`` are handed to the tracker.
     """
@@ -39,8 +40,8 @@ class AttachedConfig:
     margin_m: float = 0.03
     surface_clearance_m: float = 0.005
     face_clearance_m: float = 0.02
-    half_life_s: float = 2.0
-    min_weight: float = 15.0
+    half_life_s: float = 0.5
+    min_weight: float = 8.0
     free_space_m: float = 0.006
     free_space_factor: float = 0.5
     stride: int = 3

@@ -86,6 +86,7 @@ class ICGConfig:
     attached_sigma_m: float = 0.004
     attached_learn_fraction: float = 0.6
     attached_learn_sigma_rot: float = 0.052
+    attached_settle_s: float = 0.0
     hist_bits: int = 4
     hist_learning_rate: float = 0.2
     min_valid_fraction: float = 0.3
@@ -379,6 +380,7 @@ class ICGTracker:
         self.T: np.ndarray | None = None
         self.velocity = np.zeros(6)
         self.P = self._initial_covariance()
+        self.since_reset_s = 0.0
         self.attached: AttachedSurface | None = None
         if self.cfg.attached:
             sp = view_model.surface_points.reshape(-1, 3)
@@ -404,6 +406,7 @@ class ICGTracker:
         """Start tracking from ``T_C_M`` (4, 4), with no motion; with ``color`` (H, W, 3) the histograms
         are rebuilt."""
         self.T = np.asarray(T_C_M, float).copy()
+        self.since_reset_s = 0.0
         self.forget_motion()
         if color is not None:
             self.hist = ColorHistograms(self.cfg.hist_bits)
@@ -633,7 +636,9 @@ class ICGTracker:
                 self._correct(T, T_pred, P_pred, H_data, dt)
                 sigma_rot = self.rotation_sigma()
             self.T = T
-            if self.attached is not None and frac >= cfg.attached_learn_fraction:
+            self.since_reset_s += dt
+            settled = self.since_reset_s >= cfg.attached_settle_s
+            if self.attached is not None and settled and frac >= cfg.attached_learn_fraction:
                 if not sigma_rot > cfg.attached_learn_sigma_rot:  # nan (no filter) learns too
                     self.attached.update(T, depth, self.K, dt)
             if cfg.use_region:
