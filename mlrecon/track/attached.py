@@ -31,9 +31,9 @@ class AttachedConfig:
     ``voxel_m`` grid size; points between ``surface_clearance_m`` and ``margin_m`` from the model's surface
     and at ``z < -face_clearance_m`` are learned; the weight of a voxel halves every ``half_life_s`` of
     learning (no decay while the tracker does not learn, so the hand is remembered through an occlusion)
-    and a voxel is attached once its weight reaches ``min_weight`` (about that many frames in a row); a voxel seen
-    through by more than ``free_space_m`` loses ``free_space_factor`` of its weight; ``stride`` is the pixel
-    step of the depth sampled; at most ``max_points`` are handed to the tracker.
+    and a voxel is attached once its weight reaches ``min_weight`` (about that many frames in a row); a
+    voxel seen through by more than ``free_space_m`` loses ``free_space_factor`` of its weight; ``stride``
+    is the pixel step of the depth sampled; at most ``max_points`` are handed to the tracker.
     """
 
     voxel_m: float = 0.003
