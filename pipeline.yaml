@@ -19,7 +19,8 @@ stages:
     uses: track.icg                  # or track.foundationpose with user-supplied ONNX files
     inputs: {color: /camera/color, depth: /camera/depth, calibration: /camera/calibration,
              reinit: /probe/pose/reinit, divergence: /probe/divergence}
-    outputs: {tracked: /probe/pose/tracked, raw: /probe/pose/raw}   # raw: unheld, for the detector
+    outputs: {tracked: /probe/pose/tracked, raw: /probe/pose/raw,    # raw: unheld, for the detector
+              uncertainty: /probe/track/uncertainty}   # the pose's rotation std, deg (plot it in Rerun)
 
   - name: detect
     uses: detect.divergence
