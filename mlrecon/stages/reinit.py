@@ -105,7 +105,7 @@ class GlobalReinit(Stage):
             max=1.0,
         ),
         "twin_min_pixels": Param(
-            int, 10, "fewest visible pixels telling the pose from its 180-degree twin", min=0
+            int, 20, "fewest visible pixels telling the pose from its 180-degree twin", min=0
         ),
         "axis_shifts": Param(
             list,
