@@ -22,14 +22,19 @@ Options (``-o KEY=VALUE``):
   ``alarms_all_per_min`` is the older count: every diverged check after the first consistent one.
 * ``mode=recovery``: the chain on fault scans (``faults`` = occlusion,out-of-view,rapid, ``trials``
   default 10, cycling through them): whether the detector fired and whether tracking was back (valid,
-  within 5 mm and 5 deg of the truth) within 1 s of the probe being visible again.
+  within 5 mm and 5 deg of the truth) within 1 s of the probe being visible again. A trial passes when it
+  is back in time and either the detector fired or every tracked pose of the fault window was right
+  (``tracking_lost`` false); ``not_right_in_fault_s`` says how long the fault window went without a right
+  pose (a tracker that follows a rapid motion a few frames late, without losing the probe, has a
+  fraction of a second there and no alarm: not passed by this rule).
 
 Other options: ``seconds``, ``seeds``, ``trials``, ``first_seed`` (default 100: seeds unlike the tests'),
 ``resolution`` (default 640x480), ``alarm_mm`` / ``alarm_deg`` (5, 5: a right pose), ``keep=DIR`` (keep the
 recordings there), ``recordings=DIR`` (use ``DIR/<mode>_<seed>.mcap`` (accuracy) or
 ``DIR/fault_<fault>_<seed>.mcap`` (recovery) where it exists instead of simulating again), ``only=S1,S2``
 (recovery: run only the trials of these seeds), ``prior=1`` (accuracy, recovery: wire
-``/probe/pose/raw`` into ``reinit.global``'s optional ``pose`` port where the pipeline does not).
+``/probe/pose/raw`` into ``reinit.global``'s optional ``pose`` port where the pipeline does not),
+``set=STAGE.PARAM=VALUE;...`` (accuracy, recovery: ``--set`` overrides for the chain).
 """
 
 from __future__ import annotations
@@ -79,10 +84,13 @@ def chain_yaml(wire_prior: bool = False) -> str:
     return str(yaml.safe_dump(graph, sort_keys=False))
 
 
-def run_chain(rec: Path, out: Path, workdir: Path, wire_prior: bool = False) -> Path:
+def run_chain(rec: Path, out: Path, workdir: Path, wire_prior: bool = False, overrides: str = "") -> Path:
+    """Run the chain on ``rec`` into ``out``; ``overrides``: ``STAGE.PARAM=VALUE`` settings separated by
+    ``;``, passed on as ``--set``."""
     yaml = workdir / "chain.yaml"
     yaml.write_text(chain_yaml(wire_prior))
-    _mlrecon("run", str(yaml), "--input", str(rec), "--output", str(out))
+    sets = [a for o in overrides.split(";") if o.strip() for a in ("--set", o.strip())]
+    _mlrecon("run", str(yaml), "--input", str(rec), "--output", str(out), *sets)
     return out
 
 
@@ -298,7 +306,13 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
                     seconds,
                     str(opts.get("resolution", "640x480")),
                 )
-            res = run_chain(rec, workdir / f"{mode}_{seed}.out.mcap", workdir, _flag(opts, "prior"))
+            res = run_chain(
+                rec,
+                workdir / f"{mode}_{seed}.out.mcap",
+                workdir,
+                _flag(opts, "prior"),
+                str(opts.get("set", "")),
+            )
             m = pose_metrics(_poses(res, "/probe/pose/tracked"), _poses(rec, "/truth/probe_pose"))
             checks = _checks(res)
             first_valid = next((t for t, c in checks if c.valid and not c.diverged), None)
@@ -368,7 +382,9 @@ def _recovery(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
                 str(opts.get("resolution", "640x480")),
                 fault,
             )
-        res = run_chain(rec, workdir / f"{name}.out.mcap", workdir, _flag(opts, "prior"))
+        res = run_chain(
+            rec, workdir / f"{name}.out.mcap", workdir, _flag(opts, "prior"), str(opts.get("set", ""))
+        )
         events = json.loads(read_metadata(rec)["scene"].get("fault_events", "[]"))
         vis = [(t, float(p.value)) for _c, t, p in read(rec, ["/truth/probe_visibility"])]
         est, truth = _poses(res, "/probe/pose/tracked"), _poses(rec, "/truth/probe_pose")
@@ -388,7 +404,9 @@ def _recovery(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
             t_vis = next((t for t, _v in vis if t > low[-1]), t1) if low else t1
             fired = any(c.diverged for t, c in checks if t0 <= t <= t_vis + 1_000_000_000)
             back = next((int(t) for t, g in zip(est.t_ns, good, strict=True) if g and t >= t_vis), None)
-            lost_accuracy = bool(np.any(~good[(est.t_ns >= t0) & (est.t_ns < t_vis)]))
+            in_fault = (est.t_ns >= t0) & (est.t_ns < t_vis)
+            lost_accuracy = bool(np.any(~good[in_fault]))
+            dt = float(np.median(np.diff(est.t_ns))) * 1e-9 if len(est) > 1 else 0.0
             recovered = back is not None and back - t_vis <= 1_000_000_000
             results.append(
                 {
@@ -400,6 +418,8 @@ def _recovery(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
                     "visible_again_s": t_vis * 1e-9,
                     "detector_fired": fired,
                     "tracking_lost": lost_accuracy,
+                    # seconds of frames in the fault window without a right tracked pose
+                    "not_right_in_fault_s": float(np.sum(~good[in_fault])) * dt,
                     "back_after_s": (back - t_vis) * 1e-9 if back is not None else None,
                     "recovered": recovered,
                     "passed": recovered and (fired or not lost_accuracy),

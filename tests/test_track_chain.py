@@ -82,3 +82,23 @@ def test_chain_checks(chain_run: tuple[Path, Path]) -> None:
     # consistent checks outside the occlusion have the two centroids close together
     ok = [c for t, c in checks if c.valid and not c.diverged]
     assert ok and all(c.distance_m < 0.03 < c.threshold_m for c in ok)
+
+
+def test_bench_chain_with_the_trusted_prior_wired(tmp_path: Path) -> None:
+    # bench track -o prior=1: the tracker's raw poses also feed reinit.global's optional pose port, and the
+    # graph still validates (no new cycle: raw comes from the tracker, reinit's output is the feedback edge)
+    import importlib.util
+
+    import yaml
+
+    spec = importlib.util.spec_from_file_location("bench_track", CHAIN)
+    assert spec and spec.loader
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.chain_yaml(False) == mod.CHAIN_YAML
+    graph = yaml.safe_load(mod.chain_yaml(True))
+    reinit = next(s for s in graph["stages"] if s["uses"] == "reinit.global")
+    assert reinit["inputs"]["pose"] == "/probe/pose/raw"
+    path = tmp_path / "chain.yaml"
+    path.write_text(mod.chain_yaml(True))
+    assert main(["validate", str(path)]) == 0
