@@ -271,7 +271,11 @@ def test_an_undecided_twin_is_decided_by_the_last_trusted_pose(
     ok = DivergenceCheck(np.zeros(3), np.zeros(3), 0.01, 0.1, False, True, "consistent")
     assert not list(st.process("divergence", int(2e9), div))[0].payload.valid  # no prior yet
     st.process("pose", int(1e9), Pose(T_true))
-    st.process("divergence", int(1e9), ok)  # the tracker was right at 1 s
+    st.process("divergence", int(1e9), ok)  # one consistent check (e.g. right after a re-init): not trusted
+    assert st.trusted is None and not list(st.process("divergence", int(2e9), div))[0].payload.valid
+    for t in (int(0.33e9), int(0.67e9), int(1e9)):  # three consistent checks in a row: trusted
+        st.process("pose", t, Pose(T_true))
+        st.process("divergence", t, ok)
     out = list(st.process("divergence", int(2e9), div))[0].payload
     assert out.valid and np.allclose(out.T, T_true, atol=1e-9) and st.last_reason == "twin by the prior"
     assert not list(st.process("divergence", int(5e9), div))[0].payload.valid  # 4 s old: too old

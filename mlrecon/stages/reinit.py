@@ -51,12 +51,14 @@ class GlobalReinit(Stage):
     sure (score under ``min_score``, a rival within ``min_margin``, or the 180-degree twin undecided).
 
     Where the tracker's raw poses are wired (optional ``pose`` port, ``/probe/pose/raw``), the raw pose at
-    the last consistent check is a *trusted prior*: when the frame cannot tell the best pose from its
-    180-degree twin (the parts that differ are under the hand) and that prior is at most
-    ``prior_max_age_s`` old, the one of the two within ``prior_max_deg`` of its rotation is taken (a
-    hand-held probe does not turn half a turn about its axis in that time); when the frame decides the
-    twin against such a prior, the pose is missing. A divergence "the 180-degree twin fits better" drops
-    the prior (the tracked pose it came from was the twin)."""
+    the last consistent check, once ``prior_min_checks`` checks in a row since the last divergence were
+    consistent (one consistent check after a wrong re-initialisation proves little), is a *trusted
+    prior*: when the frame cannot tell the best pose from its 180-degree twin (the parts that differ are
+    under the hand) and that prior is at most ``prior_max_age_s`` old, the one of the two within
+    ``prior_max_deg`` of its rotation is taken (a hand-held probe does not turn half a turn about its
+    axis in that time); when the frame decides the twin against such a prior, the pose is missing. A
+    divergence "the 180-degree twin fits better" drops the prior (the tracked pose it came from was the
+    twin)."""
 
     @property
     def pv(self) -> dict[str, Any]:
@@ -131,6 +133,12 @@ class GlobalReinit(Stage):
             "a trusted pose (raw pose at a consistent check) this recent (s) decides the twin; 0: off",
             min=0.0,
         ),
+        "prior_min_checks": Param(
+            int,
+            3,
+            "a raw pose is trusted only after this many consistent checks in a row since the last divergence",
+            min=1,
+        ),
         "prior_max_deg": Param(
             float,
             60.0,
@@ -153,6 +161,7 @@ class GlobalReinit(Stage):
         self.depths = TimeBuffer(16)
         self.raws = TimeBuffer(64)
         self.trusted: tuple[int, np.ndarray] | None = None
+        self.consistent_run = 0  # consecutive consistent checks with a valid raw pose since a divergence
         self.last_score = float("nan")
         self.last_result: SearchResult | None = None
         self.last_reason = ""
@@ -245,8 +254,11 @@ class GlobalReinit(Stage):
             if not payload.diverged:
                 raw = self.raws.get(t)
                 if payload.valid and isinstance(raw, Pose) and raw.valid:
-                    self.trusted = (t, np.asarray(raw.T, float))
+                    self.consistent_run += 1
+                    if self.consistent_run >= int(self.pv["prior_min_checks"]):
+                        self.trusted = (t, np.asarray(raw.T, float))
                 return []
+            self.consistent_run = 0
             if payload.reason == TWIN_REASON:
                 self.trusted = None  # the pose it came from was the twin
             return [Out("pose", t, self.search(t))]
