@@ -31,7 +31,8 @@ stages:
   - name: reinit
     uses: reinit.global
     inputs: {divergence: /probe/divergence, mask: /probe/mask, color: /camera/color,
-             depth: /camera/depth, calibration: /camera/calibration}
+             depth: /camera/depth, calibration: /camera/calibration,
+             pose: /probe/pose/raw}   # the last trusted pose decides a 180-degree twin the frame cannot
     outputs: {pose: /probe/pose/reinit}
 
   - name: refine
