@@ -14,7 +14,7 @@ from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
 from mlrecon.runtime.stage import StageContext
 from mlrecon.stages.reinit import GlobalReinit
 from mlrecon.track.global_search import global_search, hypotheses
-from mlrecon.track.testscene import TestScene
+from mlrecon.track.testscene import Frame, TestScene
 from mlrecon.track.view_model import cached_view_model
 
 
@@ -50,13 +50,19 @@ def test_search_finds_the_pose(cache: Path) -> None:
     assert ok >= 2
 
 
-def test_stage_emits_one_pose_per_divergence(cache: Path) -> None:
+def _new_stage(cache: Path) -> tuple[GlobalReinit, Frame]:
+    """A reinit.global stage with default params and calibration given, and a frame of the test scene."""
     p = {k: v.default for k, v in GlobalReinit.params.items()}
     st = GlobalReinit(p, StageContext("reinit", np.random.default_rng(0), cache_dir=cache))
     st.setup()
     sc = TestScene()
     f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.1, 0.2, 0.3])), np.random.default_rng(0))
     st.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
+    return st, f
+
+
+def test_stage_emits_one_pose_per_divergence(cache: Path) -> None:
+    st, f = _new_stage(cache)
     for t in (1, 2):
         st.process("color", t, Image(f.color, "rgb8"))
         st.process("depth", t, Image(f.depth, "32FC1"))
@@ -241,12 +247,7 @@ def test_twin_by_prior() -> None:
 def _stage_with_frame(
     cache: Path, times_s: tuple[float, ...] = (1.0, 2.0, 5.0)
 ) -> tuple[GlobalReinit, np.ndarray]:
-    p = {k: v.default for k, v in GlobalReinit.params.items()}
-    st = GlobalReinit(p, StageContext("reinit", np.random.default_rng(0), cache_dir=cache))
-    st.setup()
-    sc = TestScene()
-    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.1, 0.2, 0.3])), np.random.default_rng(0))
-    st.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
+    st, f = _new_stage(cache)
     for t in (int(round(x * 1e9)) for x in times_s):
         st.process("color", t, Image(f.color, "rgb8"))
         st.process("depth", t, Image(f.depth, "32FC1"))

@@ -88,7 +88,7 @@ class GlobalReinit(Stage):
         "min_margin": Param(
             float,
             0.05,
-            "reject when a rival pose (10 mm / 10 deg away, not the twin) scores within this of the best",
+            "reject when a rival pose (see rival_m, rival_deg; not the twin) scores within this of the best",
             min=0.0,
             max=1.0,
         ),
