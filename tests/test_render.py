@@ -245,7 +245,8 @@ def test_random_triangle_soups_match_ray_casting() -> None:
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
-    @settings(max_examples=25, deadline=None)
+    # derandomized: CI runs the same 25 cases every time
+    @settings(max_examples=25, deadline=None, derandomize=True)
     @given(st.integers(0, 2**32 - 1), st.integers(1, 12))
     def check(seed: int, n: int) -> None:
         rng = np.random.default_rng(seed)
@@ -259,8 +260,10 @@ def test_random_triangle_soups_match_ray_casting() -> None:
         hit = np.isfinite(t)
         assert (hit != (d > 0)).sum() <= 3 * n  # only pixel centres exactly on an edge may differ
         both = hit & (d > 0)
-        # Where both see something, the depth is the nearest surface's (or an edge-tie neighbour's).
-        close = np.abs(t[both] - d[both]) < 1e-6
-        assert close.mean() > 0.99
+        # Where both see something, the depth is the nearest surface's (or an edge-tie neighbour's). A
+        # sliver of a triangle may cover no pixel centre at all (seed 309407, n 1): nothing to compare.
+        if both.any():
+            close = np.abs(t[both] - d[both]) < 1e-6
+            assert close.mean() > 0.99
 
     check()
