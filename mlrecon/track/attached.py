@@ -21,6 +21,8 @@ import dataclasses
 import numpy as np
 from scipy import ndimage
 
+from mlrecon.track.projection import depth_under, project
+
 DISTANCE_GRID_M = 0.0015
 
 
@@ -77,12 +79,6 @@ class AttachedSurface:
         self.weight = np.zeros(n)
         self.sum_p = np.zeros((n, 3))
         self.sum_n = np.zeros((n, 3))
-
-    def clear(self) -> None:
-        """Forget everything learned."""
-        self.weight[:] = 0.0
-        self.sum_p[:] = 0.0
-        self.sum_n[:] = 0.0
 
     def _voxel(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ijk = np.floor((p - self.lo) / self.cfg.voxel_m).astype(np.int64)
@@ -142,8 +138,7 @@ class AttachedSurface:
         cc = corners @ T_C_M[:3, :3].T + T_C_M[:3, 3]
         if np.any(cc[:, 2] <= 1e-3):
             return np.zeros((0, 3)), np.zeros((0, 3))
-        u = K[0, 0] * cc[:, 0] / cc[:, 2] + K[0, 2]
-        v = K[1, 1] * cc[:, 1] / cc[:, 2] + K[1, 2]
+        u, v = project(K, cc).T
         s = max(int(self.cfg.stride), 1)
         u0, u1 = max(int(u.min()), 1), min(int(np.ceil(u.max())), W - 2)
         v0, v1 = max(int(v.min()), 1), min(int(np.ceil(v.max())), H - 2)
@@ -179,15 +174,7 @@ class AttachedSurface:
             return
         pm = self.sum_p[idx] / self.weight[idx, None]
         pc = pm @ T_C_M[:3, :3].T + T_C_M[:3, 3]
-        H, W = depth.shape
-        front = pc[:, 2] > 1e-3
-        u = np.full(len(pc), -1)
-        v = np.full(len(pc), -1)
-        u[front] = np.rint(K[0, 0] * pc[front, 0] / pc[front, 2] + K[0, 2]).astype(int)
-        v[front] = np.rint(K[1, 1] * pc[front, 1] / pc[front, 2] + K[1, 2]).astype(int)
-        inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        zm = np.zeros(len(pc))
-        zm[inside] = depth[v[inside], u[inside]]
+        _, _, zm, inside = depth_under(pc, depth, K)
         through = inside & (zm > 0) & (zm > pc[:, 2] + self.cfg.free_space_m)
         f = self.cfg.free_space_factor
         self.weight[idx[through]] *= f

@@ -42,6 +42,7 @@ import numpy as np
 
 from mlrecon.geometry.transforms import se3_exp, skew, so3_log
 from mlrecon.track.attached import AttachedSurface
+from mlrecon.track.projection import depth_under, project
 from mlrecon.track.view_model import ViewModel
 
 
@@ -108,11 +109,6 @@ class TrackResult:
     rotation_sigma: float = float("nan")
 
 
-def _project(K: np.ndarray, p: np.ndarray) -> np.ndarray:
-    z = p[:, 2]
-    return np.column_stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]])
-
-
 def depth_correspondences(
     p: np.ndarray,
     n: np.ndarray,
@@ -147,17 +143,8 @@ def depth_correspondences(
     seen : ndarray
         (N,) bool, points that project into the image onto a measurement.
     """
-    H, W = depth.shape
-    N = len(p)
-    q = np.zeros((N, 3))
-    front = p[:, 2] > 1e-3
-    uv = np.full((N, 2), -1.0)
-    uv[front] = _project(K, p[front])
-    ui = np.rint(uv[:, 0]).astype(np.int64)
-    vi = np.rint(uv[:, 1]).astype(np.int64)
-    inside = front & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-    zm = np.zeros(N)
-    zm[inside] = depth[vi[inside], ui[inside]]
+    ui, vi, zm, inside = depth_under(p, depth, K)
+    q = np.zeros((len(p), 3))
     seen = inside & (zm > 0)
     q[:, 0] = (ui - K[0, 2]) / K[0, 0] * zm
     q[:, 1] = (vi - K[1, 2]) / K[1, 1] * zm
@@ -431,8 +418,8 @@ class ICGTracker:
         ok = (cp[:, 2] > 1e-3) & (cp[:, 2] + 0.001 * cn[:, 2] > 1e-3)
         c = np.zeros((len(cp), 2))
         e = np.zeros((len(cp), 2))
-        c[ok] = _project(self.K, cp[ok])
-        e[ok] = _project(self.K, cp[ok] + 0.001 * cn[ok]) - c[ok]
+        c[ok] = project(self.K, cp[ok])
+        e[ok] = project(self.K, cp[ok] + 0.001 * cn[ok]) - c[ok]
         nrm = np.linalg.norm(e, axis=1)
         ok &= nrm > 1e-9
         e[ok] /= nrm[ok, None]
@@ -479,7 +466,7 @@ class ICGTracker:
 
     def _attached_correspondences(
         self,
-        attached: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+        attached: tuple[np.ndarray, np.ndarray, np.ndarray],
         T: np.ndarray,
         depth: np.ndarray,
         radius: float,
@@ -487,7 +474,6 @@ class ICGTracker:
         """Depth correspondences at pose ``T`` of the attached surface (``AttachedSurface.points()``):
         (points, normals) in the model frame (M, 3) each, the measured camera-frame points (M, 3) and the
         points' weights (M,)."""
-        assert attached is not None
         pm, nm, w = attached
         empty = np.zeros((0, 3))
         if len(pm) == 0:
@@ -576,7 +562,7 @@ class ICGTracker:
             sp_m, sn_m = sp[ok] @ Tinv_R.T + Tinv_t, sn[ok] @ Tinv_R.T
             q_ok = q[ok]
             w_d = np.ones(len(q_ok))
-            if self.attached is not None:
+            if attached_pts is not None:
                 (a_p, a_n), a_q, aw = self._attached_correspondences(attached_pts, T, depth, radius)
                 sp_m, sn_m = np.vstack([sp_m, a_p]), np.vstack([sn_m, a_n])
                 q_ok = np.vstack([q_ok, a_q])
@@ -599,7 +585,7 @@ class ICGTracker:
                 if use_region and n_r:
                     pc = cp_m @ R.T + t
                     if np.all(pc[:, 2] > 1e-3):
-                        x = _project(self.K, pc)
+                        x = project(self.K, pc)
                         r = np.sum(e0r * (x - c0r), axis=1) - mur
                         Jx = projection_jacobian(self.K, pc)  # (N, 2, 6)
                         J = np.einsum("ni,nij->nj", e0r, Jx)

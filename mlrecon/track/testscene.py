@@ -13,6 +13,7 @@ from scipy import ndimage
 from mlrecon.geometry.transforms import invert, look_at, make_T, so3_exp
 from mlrecon.render.mesh import Mesh, make_box, make_linear_probe
 from mlrecon.render.rasterizer import render_scene
+from mlrecon.track.projection import project
 
 PHANTOM_TOP_M = 0.06
 
@@ -112,7 +113,7 @@ def cover_probe(
     a = o - 0.1 * f.T_C_P[:3, 2]  # towards the handle
 
     def px(p: np.ndarray) -> np.ndarray:
-        return np.array([K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2]])
+        return project(K, p[None])[0]
 
     axis = (px(a) - px(o)) / np.linalg.norm(px(a) - px(o))
     s = (uu - px(o)[0]) * axis[0] + (vv - px(o)[1]) * axis[1]
