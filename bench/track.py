@@ -32,9 +32,16 @@ Other options: ``seconds``, ``seeds``, ``trials``, ``first_seed`` (default 100: 
 ``resolution`` (default 640x480), ``alarm_mm`` / ``alarm_deg`` (5, 5: a right pose), ``keep=DIR`` (keep the
 recordings there), ``recordings=DIR`` (use ``DIR/<mode>_<seed>.mcap`` (accuracy) or
 ``DIR/fault_<fault>_<seed>.mcap`` (recovery) where it exists instead of simulating again), ``only=S1,S2``
-(recovery: run only the trials of these seeds), ``prior=1`` (accuracy, recovery: wire
+(recovery: run only the trials of these seeds), ``scans=MODE_SEED,...`` (accuracy: only these scans, e.g.
+``linear_311,spiral_312``, instead of every mode for every seed), ``prior=1`` (accuracy, recovery: wire
 ``/probe/pose/raw`` into ``reinit.global``'s optional ``pose`` port where the pipeline does not),
-``set=STAGE.PARAM=VALUE;...`` (accuracy, recovery: ``--set`` overrides for the chain).
+``set=STAGE.PARAM=VALUE;...`` (accuracy, recovery: ``--set`` overrides for the chain), ``probe_mesh=FILE.stl``
+(accuracy, recovery: simulate with ``--probe-mesh FILE`` and run the chain with ``--set probe.mesh=FILE``;
+recordings given by ``recordings=`` must have been simulated with the same mesh: the bench cannot check).
+Accuracy also reports, per scan, ``ARE_up_to_twin_deg`` (the mean rotation error of the valid tracked
+poses against the truth or its 180-degree twin about the probe axis, whichever is nearer: what a probe
+that looks the same turned half a turn can be tracked to) and ``twin_pct`` (% of the valid tracked poses
+nearer the twin than the truth).
 """
 
 from __future__ import annotations
@@ -64,8 +71,12 @@ def _mlrecon(*args: str) -> None:
         raise RuntimeError(f"mlrecon {' '.join(args)} failed: {r.stderr.strip()[-2000:]}")
 
 
-def simulate(out: Path, mode: str, seed: int, seconds: float, resolution: str, faults: str = "") -> Path:
-    _mlrecon(*_pipeline.simulate_args(mode, seed, seconds, resolution, out, faults))
+def simulate(
+    out: Path, mode: str, seed: int, seconds: float, resolution: str, faults: str = "", probe_mesh: str = ""
+) -> Path:
+    """Simulate one bench scan into ``out`` (``probe_mesh``: an STL for ``--probe-mesh``, "" the default)."""
+    args = _pipeline.simulate_args(mode, seed, seconds, resolution, out, faults)
+    _mlrecon(*args, *(["--probe-mesh", probe_mesh] if probe_mesh else []))
     return out
 
 
@@ -84,12 +95,21 @@ def chain_yaml(wire_prior: bool = False) -> str:
     return str(yaml.safe_dump(graph, sort_keys=False))
 
 
-def run_chain(rec: Path, out: Path, workdir: Path, wire_prior: bool = False, overrides: str = "") -> Path:
+def run_chain(
+    rec: Path,
+    out: Path,
+    workdir: Path,
+    wire_prior: bool = False,
+    overrides: str = "",
+    probe_mesh: str = "",
+) -> Path:
     """Run the chain on ``rec`` into ``out``; ``overrides``: ``STAGE.PARAM=VALUE`` settings separated by
-    ``;``, passed on as ``--set``."""
+    ``;``, passed on as ``--set``; ``probe_mesh``: the chain's ``probe.mesh`` ("" the default mesh)."""
     yaml = workdir / "chain.yaml"
     yaml.write_text(chain_yaml(wire_prior))
     sets = [a for o in overrides.split(";") if o.strip() for a in ("--set", o.strip())]
+    if probe_mesh:
+        sets += ["--set", f"probe.mesh={Path(probe_mesh).resolve()}"]
     _mlrecon("run", str(yaml), "--input", str(rec), "--output", str(out), *sets)
     return out
 
@@ -271,6 +291,30 @@ def classify_checks(
     return out
 
 
+def twin_errors(est: Any, truth: Any) -> dict[str, float]:
+    """Rotation error of a tracked pose series up to the 180-degree twin about the probe axis (z of {P}).
+
+    Returns
+    -------
+    dict
+        ``ARE_up_to_twin_deg``: mean over the valid poses of the smaller of the rotation errors of the pose
+        and of its twin against the truth, degrees (NaN without a valid pose); ``twin_pct``: % of the valid
+        poses nearer the truth as their twin.
+    """
+    from mlrecon.eval.poses import interpolate_truth
+    from mlrecon.geometry.transforms import make_T, rotation_angle, so3_exp
+
+    Tt, ok = interpolate_truth(truth, est.t_ns)
+    sel = ok & est.valid
+    if not np.any(sel):
+        return {"ARE_up_to_twin_deg": float("nan"), "twin_pct": float("nan")}
+    flip = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
+    E, G = est.T[sel], Tt[sel]
+    a = np.degrees(rotation_angle(np.swapaxes(E[:, :3, :3], 1, 2) @ G[:, :3, :3]))
+    b = np.degrees(rotation_angle(np.swapaxes((E @ flip)[:, :3, :3], 1, 2) @ G[:, :3, :3]))
+    return {"ARE_up_to_twin_deg": float(np.mean(np.minimum(a, b))), "twin_pct": float(100 * np.mean(b < a))}
+
+
 def _no_pose_s(est: Any) -> tuple[float | None, float]:
     """(stream seconds from the first frame to the first valid pose or None, seconds of missing poses
     after it) of a tracked pose series (one pose per frame)."""
@@ -287,14 +331,24 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
     seeds = int(opts.get("seeds", 2 if opts.get("quick") else 5))
     seconds = float(opts.get("seconds", 5 if opts.get("quick") else 10))
     first = int(opts.get("first_seed", 100))
+    mesh = str(opts.get("probe_mesh", ""))
     out: dict[str, Any] = {"seconds": seconds, "seeds": list(range(first, first + seeds)), "modes": {}}
+    out["probe_mesh"] = mesh or "default"
     alarm_m = float(opts.get("alarm_mm", 5.0)) * 1e-3
     alarm_deg = float(opts.get("alarm_deg", 5.0))
     alarms, minutes = 0, 0.0
     totals: dict[str, float] = {}
-    for mode in str(opts.get("modes", "linear,back-and-forth,spiral")).split(","):
+    pairs = [
+        (mode, seed)
+        for mode in str(opts.get("modes", "linear,back-and-forth,spiral")).split(",")
+        for seed in range(first, first + seeds)
+    ]
+    if opts.get("scans"):  # MODE_SEED,...: these scans only (e.g. one mode per seed)
+        pairs = [(n.rsplit("_", 1)[0], int(n.rsplit("_", 1)[1])) for n in str(opts["scans"]).split(",") if n]
+        out["seeds"] = sorted({s for _m, s in pairs})
+    for mode in dict.fromkeys(m for m, _s in pairs):
         runs = []
-        for seed in range(first, first + seeds):
+        for seed in (s for m, s in pairs if m == mode):
             given = Path(str(opts["recordings"])) / f"{mode}_{seed}.mcap" if opts.get("recordings") else None
             if given is not None and given.is_file():
                 rec = given  # re-evaluate the chain on recordings simulated before
@@ -305,6 +359,7 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
                     seed,
                     seconds,
                     str(opts.get("resolution", "640x480")),
+                    probe_mesh=mesh,
                 )
             res = run_chain(
                 rec,
@@ -312,8 +367,10 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
                 workdir,
                 _flag(opts, "prior"),
                 str(opts.get("set", "")),
+                mesh,
             )
             m = pose_metrics(_poses(res, "/probe/pose/tracked"), _poses(rec, "/truth/probe_pose"))
+            m.update(twin_errors(_poses(res, "/probe/pose/tracked"), _poses(rec, "/truth/probe_pose")))
             checks = _checks(res)
             first_valid = next((t for t, c in checks if c.valid and not c.diverged), None)
             fa = sum(1 for t, c in checks if c.diverged and first_valid is not None and t > first_valid)
@@ -334,12 +391,14 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
                 ("scans_without_pose", int(first_s is None)),
             ):
                 totals[k] = totals.get(k, 0) + v
+            m["seed"] = seed
             runs.append(m)
             if not opts.get("keep"):
                 if rec != given:
                     rec.unlink(missing_ok=True)
                 res.unlink(missing_ok=True)
-        out["modes"][mode] = {"summary": summarize(runs, (*METRICS, "missing_pct")), "runs": runs}
+        keys = (*METRICS, "missing_pct", "ARE_up_to_twin_deg", "twin_pct")
+        out["modes"][mode] = {"summary": summarize(runs, keys), "runs": runs}
     out["alarms_all_per_min"] = alarms / minutes if minutes else None
     out["false_alarms_per_5min"] = totals.get("false_alarms", 0) / minutes * 5.0 if minutes else None
     out["checks"] = totals
@@ -381,9 +440,15 @@ def _recovery(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
                 seconds,
                 str(opts.get("resolution", "640x480")),
                 fault,
+                str(opts.get("probe_mesh", "")),
             )
         res = run_chain(
-            rec, workdir / f"{name}.out.mcap", workdir, _flag(opts, "prior"), str(opts.get("set", ""))
+            rec,
+            workdir / f"{name}.out.mcap",
+            workdir,
+            _flag(opts, "prior"),
+            str(opts.get("set", "")),
+            str(opts.get("probe_mesh", "")),
         )
         events = json.loads(read_metadata(rec)["scene"].get("fault_events", "[]"))
         vis = [(t, float(p.value)) for _c, t, p in read(rec, ["/truth/probe_visibility"])]

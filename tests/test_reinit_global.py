@@ -50,6 +50,15 @@ def test_search_finds_the_pose(cache: Path) -> None:
     assert ok >= 2
 
 
+def _pose(outs: object) -> Pose:
+    """The pose of one diverged check's outputs (the pose, and with a valid one its twin flag)."""
+    out = list(outs)  # type: ignore[call-overload]
+    poses = [o.payload for o in out if o.port == "pose"]
+    flags = [o.payload.value for o in out if o.port == "twin"]
+    assert len(poses) == 1 and len(flags) == int(poses[0].valid), out
+    return poses[0]
+
+
 def _new_stage(cache: Path) -> tuple[GlobalReinit, Frame]:
     """A reinit.global stage with default params and calibration given, and a frame of the test scene."""
     p = {k: v.default for k, v in GlobalReinit.params.items()}
@@ -71,14 +80,14 @@ def test_stage_emits_one_pose_per_divergence(cache: Path) -> None:
     chk = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True)
     assert list(st.process("divergence", 1, DivergenceCheck(np.zeros(3), np.zeros(3), 0.0, 0.1, False))) == []
     out = list(st.process("divergence", 1, chk))
-    assert len(out) == 1 and out[0].log_time_ns == 1 and isinstance(out[0].payload, Pose)
-    assert out[0].payload.valid
+    assert [o.port for o in out] == ["pose", "twin"] and all(o.log_time_ns == 1 for o in out)
+    assert out[0].payload.valid and out[1].payload.value == 1.0  # the ridge in view: the twin decided
     assert np.linalg.norm(out[0].payload.T[:3, 3] - f.T_C_P[:3, 3]) < 0.01
-    # an empty mask: a missing pose, no exception
+    # an empty mask: a missing pose (and no twin flag), no exception
     out2 = list(st.process("divergence", 2, chk))
     assert len(out2) == 1 and not out2[0].payload.valid
     # a check with no frame buffered at its time
-    assert not list(st.process("divergence", 99, chk))[0].payload.valid
+    assert not _pose(st.process("divergence", 99, chk)).valid
 
 
 def test_twin_decided_by_depth_and_colour_where_the_mask_misses_the_ridge() -> None:
@@ -198,10 +207,11 @@ def test_stage_rejects_an_ambiguous_search(cache: Path, monkeypatch: pytest.Monk
     T = np.eye(4)
     for score, rival, valid in ((0.8, 0.77, False), (0.8, 0.70, True), (0.40, 0.0, False), (0.5, 0.3, True)):
         monkeypatch.setattr(
-            reinit, "global_search", lambda *a, s=score, r=rival, **k: SearchResult(T, s, 0.9, 0.9, 1, r)
+            reinit,
+            "global_search",
+            lambda *a, s=score, r=rival, **k: SearchResult(T, s, 0.9, 0.9, 1, r, 0.3, (60, 50)),
         )
-        out = list(st.process("divergence", 1, chk))
-        assert len(out) == 1 and out[0].payload.valid == valid, (score, rival)
+        assert _pose(st.process("divergence", 1, chk)).valid == valid, (score, rival)
 
 
 def test_twin_pixels_and_the_twin_decision() -> None:
@@ -228,7 +238,51 @@ def test_twin_pixels_and_the_twin_decision() -> None:
     assert twin_decided(res(0.3, (60, 50)), 0.1, 10)
     assert not twin_decided(res(0.05, (60, 50)), 0.1, 10)  # too close to call
     assert not twin_decided(res(0.3, (60, 5)), 0.1, 10)  # the ridge is under the hand
-    assert twin_decided(res(float("nan"), (3, 0)), 0.1, 10)  # a symmetric mesh: nothing to decide
+    # the mesh looks the same as its twin from here: a coin flip, not a decision
+    assert not twin_decided(res(float("nan"), (3, 0)), 0.1, 10)
+    # votes of the search's neighbouring poses: decided only when all pick the same twin by the margin,
+    # each over enough visible pixels
+    voted = res(0.2, (60, 50))
+    voted.twin_votes = [(0.3, 50), (0.2, 40)]
+    assert twin_decided(voted, 0.1, 10)
+    voted.twin_votes = [(0.3, 50), (-0.05, 40)]  # one neighbour prefers the twin
+    assert not twin_decided(voted, 0.1, 10)
+    voted.twin_votes = [(0.3, 50), (0.3, 5)]  # one neighbour's differing pixels are hidden
+    assert not twin_decided(voted, 0.1, 10)
+
+
+def test_twin_votes_of_neighbouring_poses() -> None:
+    from mlrecon.geometry.transforms import make_T, so3_exp
+    from mlrecon.track.twin import FLIP, twin_votes
+
+    sc = TestScene(hand=False)
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.3, 2.5])), np.random.default_rng(0))
+    T = f.T_C_P
+    near = T @ make_T(so3_exp(np.radians([0.0, 1.0, 2.0])), np.array([0.001, 0.0, 0.0]))
+    far = T @ make_T(so3_exp(np.radians([0.0, 0.0, 60.0])), np.zeros(3))
+    tried = [(0.9, T), (0.5, far), (0.8, near @ FLIP), (0.7, near)]
+    votes = twin_votes(sc.probe, T, tried, f.mask, f.depth, sc.K, f.color, k=5)
+    assert len(votes) == 3  # the far pose does not vote
+    assert all(v > 0.1 and n >= 20 for v, n in votes)  # the ridge in view: all for the true pose
+    # the same votes, for the twin: all against it
+    twin = twin_votes(sc.probe, T @ FLIP, tried, f.mask, f.depth, sc.K, f.color, k=2)
+    assert len(twin) == 2 and all(v < -0.1 for v, _n in twin)
+
+
+def test_half_turn_symmetry_of_meshes() -> None:
+    from mlrecon.render.mesh import Mesh, make_box
+    from mlrecon.track.twin import looks_half_turn_symmetric
+
+    sym, geo, col = looks_half_turn_symmetric(make_box((0.04, 0.02, 0.12), (0.0, 0.0, -0.06)))
+    assert sym and geo < 0.005 and col == 0.0  # a box on the axis
+    assert not looks_half_turn_symmetric(make_box((0.04, 0.02, 0.12), (0.005, 0.0, -0.06)))[0]  # off it
+    sym, geo, col = looks_half_turn_symmetric(make_linear_probe())  # the ridge: in shape and colour
+    assert not sym and geo > 0.005 and col > 0.02
+    box = make_box((0.04, 0.02, 0.12), (0.0, 0.0, -0.06))
+    colors = np.full((len(box.faces), 3), 128, np.uint8)
+    n = box.face_normals()
+    colors[n[:, 0] > 0.9] = (200, 60, 40)  # one side coloured: the camera can tell
+    assert not looks_half_turn_symmetric(Mesh(box.vertices, box.faces, colors))[0]
 
 
 def test_twin_by_prior() -> None:
@@ -255,41 +309,124 @@ def _stage_with_frame(
     return st, f.T_C_P
 
 
-def test_an_undecided_twin_is_decided_by_the_last_trusted_pose(
+def test_an_undecided_twin_is_flagged_or_decided_by_the_last_trusted_pose(
     cache: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # the frame cannot tell the pose from its twin (the differing pixels are under the hand): the raw pose
-    # of the last consistent check, if recent, decides; without it, or too old, no pose
+    # the frame cannot tell the pose from its twin (the differing pixels are under the hand): without a
+    # prior the pose is emitted, flagged undecided (twin 0), where enough of the probe is visible; a track
+    # started so gives an undecided prior (continuity, still flagged); the raw pose of the last consistent
+    # checks of a decided track, if recent, decides
     import mlrecon.stages.reinit as reinit
     from mlrecon.stages.detect import TWIN_REASON
     from mlrecon.stages.reinit import FLIP
     from mlrecon.track.global_search import SearchResult
 
     st, T_true = _stage_with_frame(cache)
-    undecided = SearchResult(T_true @ FLIP, 0.8, 0.9, 0.9, 1, 0.0, 0.3, (60, 3))
-    monkeypatch.setattr(reinit, "global_search", lambda *a, **k: undecided)
+    logged: list[str] = []
+    st.context.log = logged.append
+
+    def answer(T: np.ndarray, visible_px: int) -> None:
+        res = SearchResult(T, 0.8, 0.9, 0.9, 1, 0.0, 0.3, (60, visible_px))
+        monkeypatch.setattr(reinit, "global_search", lambda *a, **k: res)
+
+    def flag(t: int) -> tuple[Pose, float]:
+        out = list(st.process("divergence", t, div))
+        return out[0].payload, (out[1].payload.value if len(out) > 1 else float("nan"))
+
+    def consistent(T: np.ndarray) -> None:
+        for t in (int(0.33e9), int(0.67e9), int(1e9)):  # three consistent checks in a row: trusted
+            st.process("pose", t, Pose(T))
+            st.process("divergence", t, ok)
+
     div = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True, True, "tracker has no pose")
     ok = DivergenceCheck(np.zeros(3), np.zeros(3), 0.01, 0.1, False, True, "consistent")
-    assert not list(st.process("divergence", int(2e9), div))[0].payload.valid  # no prior yet
-    st.process("pose", int(1e9), Pose(T_true))
-    st.process("divergence", int(1e9), ok)  # one consistent check (e.g. right after a re-init): not trusted
-    assert st.trusted is None and not list(st.process("divergence", int(2e9), div))[0].payload.valid
-    for t in (int(0.33e9), int(0.67e9), int(1e9)):  # three consistent checks in a row: trusted
-        st.process("pose", t, Pose(T_true))
-        st.process("divergence", t, ok)
-    out = list(st.process("divergence", int(2e9), div))[0].payload
-    assert out.valid and np.allclose(out.T, T_true, atol=1e-9) and st.last_reason == "twin by the prior"
-    assert not list(st.process("divergence", int(5e9), div))[0].payload.valid  # 4 s old: too old
-    # a decided twin test against a recent prior: no pose
-    decided = SearchResult(T_true @ FLIP, 0.8, 0.9, 0.9, 1, 0.0, 0.3, (60, 50))
-    monkeypatch.setattr(reinit, "global_search", lambda *a, **k: decided)
-    assert not list(st.process("divergence", int(2e9), div))[0].payload.valid
+    answer(T_true @ FLIP, 3)
+    monkeypatch.setattr(reinit, "visible_fraction", lambda *a, **k: 0.3)
+    assert not _pose(st.process("divergence", int(2e9), div)).valid  # mostly hidden: no pose
+    assert st.last_reason == "twin undecided, probe mostly hidden"
+    monkeypatch.setattr(reinit, "visible_fraction", lambda *a, **k: 0.9)
+    pose, decided = flag(int(2e9))
+    assert pose.valid and np.allclose(pose.T, T_true @ FLIP) and decided == 0.0
+    assert len(logged) == 1 and "twin undecided" in logged[0]
+    # the track from that pose: its prior keeps the next undecided search on the same twin, still flagged
+    consistent(T_true @ FLIP)
+    assert st.trusted is not None and st.trusted[2] is False
+    answer(T_true, 3)
+    pose, decided = flag(int(2e9))
+    assert pose.valid and np.allclose(pose.T, T_true @ FLIP, atol=1e-9) and decided == 0.0
+    # a frame that decides wins over an undecided prior
+    answer(T_true, 50)
+    pose, decided = flag(int(2e9))
+    assert pose.valid and np.allclose(pose.T, T_true) and decided == 1.0
+    # ... and its track is a decided prior: an undecided search takes its twin, decided
+    consistent(T_true)
+    answer(T_true @ FLIP, 3)
+    pose, decided = flag(int(2e9))
+    assert pose.valid and np.allclose(pose.T, T_true, atol=1e-9) and decided == 1.0
+    assert st.last_reason == "twin by the prior"
+    pose, decided = flag(int(5e9))  # 4 s old: too old, flagged again
+    assert pose.valid and decided == 0.0
+    # a decided twin test against a recent decided prior: no pose (the last pose was flagged, so its
+    # track is an undecided prior until a decided pose starts a new one)
+    consistent(T_true)
+    assert st.trusted is not None and st.trusted[2] is False
+    answer(T_true, 50)
+    assert flag(int(2e9))[1] == 1.0
+    consistent(T_true)
+    answer(T_true @ FLIP, 50)
+    assert not _pose(st.process("divergence", int(2e9), div)).valid
     assert st.last_reason == "twin against the prior"
     # the detector found the tracked pose to be the twin: the prior is dropped
     st.process(
         "divergence", int(2e9), DivergenceCheck(np.zeros(3), np.zeros(3), 0.0, 0.1, True, True, TWIN_REASON)
     )
     assert st.trusted is None
+    # emit_undecided off: the older rule, no pose
+    st.params["emit_undecided"] = False
+    answer(T_true @ FLIP, 3)
+    assert not _pose(st.process("divergence", int(2e9), div)).valid
+    assert st.last_reason == "twin undecided"
+
+
+def test_a_half_turn_symmetric_mesh_never_decides_its_twin(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a mesh the camera cannot tell from its half-turned copy: said once at setup, every pose flagged
+    # (even when the twin test's votes happen to agree), and the detector's twin check is off
+    import mlrecon.stages.reinit as reinit
+    from mlrecon.render.mesh import make_box, save_stl
+    from mlrecon.stages.detect import DivergenceDetector
+    from mlrecon.track.global_search import SearchResult
+
+    stl = tmp_path / "box.stl"
+    save_stl(stl, make_box((0.04, 0.02, 0.12), (0.0, 0.0, -0.06)))
+    settings = {"probe": {"mesh": str(stl), "mesh_frame": "as-is"}}
+    logged: list[str] = []
+    p = {k: v.default for k, v in GlobalReinit.params.items()}
+    ctx = StageContext("reinit", np.random.default_rng(0), settings, cache_dir=tmp_path, log=logged.append)
+    st = GlobalReinit(p, ctx)
+    st.setup()
+    assert st.symmetric and len(logged) == 1 and "looks the same turned 180 deg" in logged[0]
+    assert "box.stl" in logged[0] and "colour a marker" in logged[0]
+    st.process("calibration", 0, CameraInfo(np.diag([500.0, 500.0, 1.0]), 64, 48))
+    for port, img in (
+        ("color", Image(np.zeros((48, 64, 3), np.uint8), "rgb8")),
+        ("depth", Image(np.ones((48, 64), np.float32), "32FC1")),
+        ("mask", Image(np.full((48, 64), 255, np.uint8), "mono8")),
+    ):
+        st.process(port, 1, img)
+    res = SearchResult(np.eye(4), 0.8, 0.9, 0.9, 1, 0.0, 0.5, (60, 50))
+    res.twin_votes = [(0.5, 50), (0.4, 50)]
+    monkeypatch.setattr(reinit, "global_search", lambda *a, **k: res)
+    monkeypatch.setattr(reinit, "visible_fraction", lambda *a, **k: 0.9)
+    out = list(st.process("divergence", 1, DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True)))
+    assert out[0].payload.valid and out[1].payload.value == 0.0
+    d = DivergenceDetector(
+        {k: v.default for k, v in DivergenceDetector.params.items()},
+        StageContext("detect", np.random.default_rng(0), settings, cache_dir=tmp_path, log=logged.append),
+    )
+    d.setup()
+    assert not d.twin_check and "twin check off" in logged[-1]
 
 
 def test_a_close_rival_is_overruled_by_the_previous_search(
@@ -312,11 +449,11 @@ def test_a_close_rival_is_overruled_by_the_previous_search(
         monkeypatch.setattr(reinit, "global_search", lambda *a, **k: res)
 
     answer(near)
-    assert not list(st.process("divergence", int(1e9), div))[0].payload.valid  # alone: too close to call
+    assert not _pose(st.process("divergence", int(1e9), div)).valid  # alone: too close to call
     answer(T_true)
-    out = list(st.process("divergence", int(1.33e9), div))[0].payload
+    out = _pose(st.process("divergence", int(1.33e9), div))
     assert out.valid and st.last_reason == "rival, but the previous search agrees"
     answer(far)
-    assert not list(st.process("divergence", int(1.67e9), div))[0].payload.valid  # disagrees with T_true
+    assert not _pose(st.process("divergence", int(1.67e9), div)).valid  # disagrees with T_true
     answer(far)
-    assert not list(st.process("divergence", int(5e9), div))[0].payload.valid  # 3 s after: too long ago
+    assert not _pose(st.process("divergence", int(5e9), div)).valid  # 3 s after: too long ago

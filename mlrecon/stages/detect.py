@@ -20,7 +20,7 @@ from mlrecon.track.divergence import (
     visual_centroid,
 )
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
-from mlrecon.track.twin import twin_costs
+from mlrecon.track.twin import looks_half_turn_symmetric, twin_costs
 
 TWIN_REASON = "the 180-degree twin fits better"
 
@@ -38,7 +38,10 @@ class DivergenceDetector(Stage):
     its 180-degree twin on the pixels where their renderings differ (:func:`~mlrecon.track.twin.twin_costs`,
     with the colour frame where ``color`` is wired): when the twin costs less by more than ``twin_margin``
     on ``twin_checks`` consecutive checks, over at least ``twin_min_pixels`` differing pixels, the check is
-    diverged with the reason "the 180-degree twin fits better" and the tracker is re-initialised."""
+    diverged with the reason "the 180-degree twin fits better" and the tracker is re-initialised. A mesh
+    that looks the same turned half a turn about its axis
+    (:func:`~mlrecon.track.twin.looks_half_turn_symmetric`, measured once at setup) has no twin the camera
+    can tell: the twin test is off for it (said once in the log), so that noise does not flip its track."""
 
     @property
     def pv(self) -> dict[str, Any]:
@@ -86,6 +89,16 @@ class DivergenceDetector(Stage):
         self.done: set[int] = set()
         self.twin_wins = 0
         self.flip = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
+        self.twin_check = bool(self.pv["twin_check"])
+        if self.twin_check:
+            symmetric, geo, col = looks_half_turn_symmetric(self.mesh)
+            if symmetric:
+                self.twin_check = False
+                self.context.log(
+                    f"twin check off: the probe mesh looks the same turned 180 deg about its axis "
+                    f"({100 * geo:.2f} % of its surface differs by more than 2 mm, {100 * col:.2f} % in "
+                    "colour), so a track's twin cannot be told from the camera"
+                )
 
     def _twin_fits_better(self, pose: Pose, mask: np.ndarray, depth: np.ndarray, t: int) -> bool:
         """One twin test (see the class docstring); True when the twin has won ``twin_checks`` in a row."""
@@ -128,7 +141,7 @@ class DivergenceDetector(Stage):
             m.data, d.data, self.K, self.pv["d_min"], self.pv["d_max"], int(self.pv["min_pixels"])
         )
         v = check(c_vis, self._centroid_tracked(p), self.threshold)
-        if v.valid and not v.diverged and bool(self.pv["twin_check"]):
+        if v.valid and not v.diverged and self.twin_check:
             if self._twin_fits_better(p, m.data, d.data, t):
                 v.diverged, v.reason = True, TWIN_REASON
         elif v.diverged or not v.valid:

@@ -8,27 +8,49 @@ from typing import Any
 import numpy as np
 
 from mlrecon.geometry.transforms import make_T, rotation_angle, so3_exp
-from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
+from mlrecon.render.mesh import Mesh
+from mlrecon.render.rasterizer import render
+from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose, Scalar
 from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, register_stage
 from mlrecon.stages.detect import TWIN_REASON
 from mlrecon.track.global_search import SearchResult, global_search, render_score, rival_score
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
+from mlrecon.track.twin import looks_half_turn_symmetric
 from mlrecon.track.view_model import cached_view_model
 
 
 def twin_decided(res: SearchResult, min_margin: float, min_pixels: int) -> bool:
-    """Whether the search's 180-degree twin decision can be trusted: the mesh looks the same as its twin
-    from here (under ``min_pixels`` differing pixels even unoccluded: nothing to decide), or the twin test
-    saw at least ``min_pixels`` and decided by at least ``min_margin``. When the parts that tell the twins
-    apart are hidden (by the hand), or the costs are too close, the pose is a coin flip: not trusted."""
+    """Whether the frame decides the search's 180-degree twin: at least ``min_pixels`` pixels that tell the
+    pose from its twin are visible, and every vote of the twin test (``res.twin_votes``, the test at the
+    search's best poses near it; ``res.twin_margin`` alone without votes) picks the same twin by at least
+    ``min_margin`` over at least ``min_pixels`` visible pixels. Otherwise the twin is *undecided*: the parts
+    that tell the twins apart are hidden (by the hand), the costs are too close, a pose error of a degree
+    or two flips the test, or the mesh looks the same as its twin from here (under ``min_pixels``
+    differing pixels: a coin flip, not a decision)."""
     n_all, n_visible = res.twin_pixels
-    if n_all < min_pixels:
-        return True
-    return n_visible >= min_pixels and bool(res.twin_margin >= min_margin)
+    if n_all < min_pixels or n_visible < min_pixels:
+        return False
+    votes = res.twin_votes or [(res.twin_margin, n_visible)]
+    return all(bool(v >= min_margin) and n >= min_pixels for v, n in votes)
 
 
 FLIP = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
 """A turn of 180 degrees about the probe's long axis (z of {P}): a pose's twin is ``T @ FLIP``."""
+
+
+def visible_fraction(
+    mesh: Mesh, T: np.ndarray, depth: np.ndarray, K: np.ndarray, occlusion_m: float = 0.004
+) -> float:
+    """Fraction (0..1) of the mesh's rendered pixels at pose ``T`` (4, 4) that are not behind a nearer
+    measurement of ``depth`` (H, W) metres by more than ``occlusion_m``: how much of the probe the camera
+    sees (0 when it renders no pixel)."""
+    H, W = depth.shape
+    r = render(mesh, T, K, W, H)
+    n = int(r.mask.sum())
+    if n == 0:
+        return 0.0
+    hidden = r.mask & (depth > 0) & (depth < r.depth - occlusion_m)
+    return float(n - int(hidden.sum())) / n
 
 
 def twin_by_prior(T: np.ndarray, T_prior: np.ndarray, max_deg: float) -> bool | None:
@@ -58,7 +80,18 @@ class GlobalReinit(Stage):
     ``prior_max_deg`` of its rotation is taken (a hand-held probe does not turn half a turn about its
     axis in that time); when the frame decides the twin against such a prior, the pose is missing. A
     divergence "the 180-degree twin fits better" drops the prior (the tracked pose it came from was the
-    twin)."""
+    twin).
+
+    **An undecided twin.** When the score and rival rules pass but neither the frame nor a decided prior
+    decides the twin, the pose is emitted anyway (``emit_undecided``, if at least ``undecided_min_visible``
+    of the probe's rendered pixels are visible: with most of the probe hidden the search also errs about
+    the axis) and flagged: the optional ``twin`` output says, with every valid pose, 1 (twin decided) or 0
+    (undecided: the pose or its 180-degree twin, a mirrored ultrasound image plane). The position is right
+    either way. A track that started from an undecided pose gives an undecided prior: it keeps later
+    re-initialisations on the same twin (continuity) but never makes them decided. A mesh that looks the
+    same turned half a turn about its axis (:func:`~mlrecon.track.twin.looks_half_turn_symmetric`,
+    measured once at setup and said once in the log) never decides the twin from the camera: its poses
+    are all flagged unless a decided prior exists."""
 
     @property
     def pv(self) -> dict[str, Any]:
@@ -77,7 +110,13 @@ class GlobalReinit(Stage):
             optional=True,
         ),
     }
-    outputs = {"pose": OutputPort(Pose, "re-initialised T_C_P (missing if the search failed)")}
+    outputs = {
+        "pose": OutputPort(Pose, "re-initialised T_C_P (missing if the search failed)"),
+        "twin": OutputPort(
+            Scalar,
+            "with every valid pose: 1 if its 180-degree twin is decided, 0 if not (the pose or its twin)",
+        ),
+    }
     params = {
         "n_views": Param(int, 500, "view-model viewpoints (shared cache with track.icg)", min=20),
         "n_points": Param(int, 200, "points per view", min=20),
@@ -145,6 +184,19 @@ class GlobalReinit(Stage):
             "the chosen twin must be within this of the trusted pose's rotation, degrees",
             min=0.0,
         ),
+        "twin_voters": Param(
+            int, 5, "the twin test runs at this many of the search's best poses; all must agree", min=1
+        ),
+        "emit_undecided": Param(
+            bool, True, "emit a pose whose 180-degree twin is undecided, flagged 0 on the twin output"
+        ),
+        "undecided_min_visible": Param(
+            float,
+            0.5,
+            "an undecided pose is emitted only if this fraction of its rendered pixels is visible",
+            min=0.0,
+            max=1.0,
+        ),
         "d_min": Param(float, 0.1, "nearest valid depth, metres", min=0.0),
         "d_max": Param(float, 2.0, "farthest valid depth, metres", min=0.0),
     }
@@ -155,24 +207,35 @@ class GlobalReinit(Stage):
         self.vm = cached_view_model(
             self.mesh, self.context.cache_dir, n_views=int(self.pv["n_views"]), n_surface=n, n_contour=n
         )
+        self.symmetric, geo, col = looks_half_turn_symmetric(self.mesh)
+        if self.symmetric:
+            name = self.context.setting("probe.mesh") or "(the default mesh)"
+            self.context.log(
+                f"probe mesh {name} looks the same turned 180 deg about its axis ({100 * geo:.2f} % of its "
+                f"surface differs by more than 2 mm, {100 * col:.2f} % in colour): the image's left-right "
+                "cannot be told from the camera; colour a marker in the mesh to decide it. Its poses are "
+                "emitted with the twin undecided (twin output 0)."
+            )
         self.K: np.ndarray | None = None
         self.masks = TimeBuffer(8)
         self.colors = TimeBuffer(16)
         self.depths = TimeBuffer(16)
         self.raws = TimeBuffer(64)
-        self.trusted: tuple[int, np.ndarray] | None = None
+        self.trusted: tuple[int, np.ndarray, bool] | None = None  # (time, raw pose, twin decided)
+        self.track_decided = False  # the twin of the last emitted pose (so of the track since) is decided
+        self.decided_now = False  # the twin of the pose the last search emitted is decided
         self.consistent_run = 0  # consecutive consistent checks with a valid raw pose since a divergence
         self.last_score = float("nan")
         self.last_result: SearchResult | None = None
         self.last_reason = ""
         self.previous: tuple[int, np.ndarray] | None = None  # the last search's best pose (score passed)
 
-    def _prior(self, t: int) -> np.ndarray | None:
-        """The trusted pose (4, 4) if it is recent enough at ``t``, else None."""
+    def _prior(self, t: int) -> tuple[np.ndarray, bool] | None:
+        """The trusted pose (4, 4) and whether its twin was decided, if it is recent enough at ``t``."""
         age = float(self.pv["prior_max_age_s"])
         if self.trusted is None or age <= 0 or (t - self.trusted[0]) * 1e-9 > age:
             return None
-        return self.trusted[1]
+        return self.trusted[1], self.trusted[2]
 
     def _agree(self, T: np.ndarray, T_prev: np.ndarray) -> bool:
         """Whether two searches' best poses (4, 4) are the same hypothesis: within ``agree_m`` and
@@ -184,6 +247,10 @@ class GlobalReinit(Stage):
     def _refuse(self, reason: str) -> Pose:
         self.last_reason = reason
         return Pose.missing()
+
+    def _emit(self, T: np.ndarray, decided: bool) -> Pose:
+        self.decided_now = decided
+        return Pose(T)
 
     def search(self, t: int) -> Pose:
         m, c, d = self.masks.get(t), self.colors.get(t), self.depths.get(t)
@@ -205,6 +272,10 @@ class GlobalReinit(Stage):
             occluded_cost=float(self.pv["occluded_cost"]),
             occluded_contour=True,
             refine_region=bool(self.pv["refine_region"]),
+            twin_check=not self.symmetric,
+            twin_voters=int(self.pv["twin_voters"]),
+            vote_m=float(self.pv["rival_m"]),
+            vote_deg=float(self.pv["rival_deg"]),
         )
         self.last_score = res.score
         self.last_result = res
@@ -223,13 +294,26 @@ class GlobalReinit(Stage):
             self.last_reason = "rival, but the previous search agrees"
         T = res.T
         prior = self._prior(t)
-        keep = None if prior is None else twin_by_prior(T, prior, float(self.pv["prior_max_deg"]))
-        if twin_decided(res, float(self.pv["twin_min_margin"]), int(self.pv["twin_min_pixels"])):
-            if keep is False:
+        keep = None if prior is None else twin_by_prior(T, prior[0], float(self.pv["prior_max_deg"]))
+        prior_decided = prior is not None and prior[1]
+        min_margin, min_px = float(self.pv["twin_min_margin"]), int(self.pv["twin_min_pixels"])
+        if not self.symmetric and twin_decided(res, min_margin, min_px):
+            if keep is False and prior_decided:
                 return self._refuse("twin against the prior")
-            return Pose(T)
+            return self._emit(T, True)
         if keep is None:
-            return self._refuse("twin undecided")
+            if not bool(self.pv["emit_undecided"]):
+                return self._refuse("twin undecided")
+            d32 = np.asarray(d.data, np.float64)
+            vis = visible_fraction(self.mesh, T, d32, self.K)
+            if vis < float(self.pv["undecided_min_visible"]):
+                return self._refuse("twin undecided, probe mostly hidden")
+            self.last_reason = "twin undecided: emitted, flagged"
+            self.context.log(
+                f"t={t * 1e-9:.2f} s: pose emitted with its 180-degree twin undecided (twin 0; score "
+                f"{res.score:.2f}, {100 * vis:.0f} % visible): it may be half a turn off about the probe axis"
+            )
+            return self._emit(T, False)
         if not keep:
             T = T @ FLIP
             score = render_score(
@@ -242,8 +326,11 @@ class GlobalReinit(Stage):
             )[0]
             if score < float(self.pv["min_score"]):
                 return self._refuse("score")
+        if not prior_decided:
+            self.last_reason = "twin by an undecided prior: kept on the track's twin, flagged"
+            return self._emit(T, False)
         self.last_reason = "twin by the prior"
-        return Pose(T)
+        return self._emit(T, True)
 
     def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
         t = log_time_ns
@@ -256,12 +343,17 @@ class GlobalReinit(Stage):
                 if payload.valid and isinstance(raw, Pose) and raw.valid:
                     self.consistent_run += 1
                     if self.consistent_run >= int(self.pv["prior_min_checks"]):
-                        self.trusted = (t, np.asarray(raw.T, float))
+                        self.trusted = (t, np.asarray(raw.T, float), self.track_decided)
                 return []
             self.consistent_run = 0
             if payload.reason == TWIN_REASON:
                 self.trusted = None  # the pose it came from was the twin
-            return [Out("pose", t, self.search(t))]
+            pose = self.search(t)
+            if not pose.valid:
+                return [Out("pose", t, pose)]
+            self.track_decided = self.decided_now
+            flag = Scalar(1.0 if self.decided_now else 0.0, "twin_decided")
+            return [Out("pose", t, pose), Out("twin", t, flag)]
         {"mask": self.masks, "color": self.colors, "depth": self.depths, "pose": self.raws}[port].put(
             t, payload
         )

@@ -16,7 +16,10 @@
    scored by rendering the mesh (:func:`render_score`: mask IoU, depth agreement and, where the mesh has
    colours, colour agreement).
 4. The best pose and its 180-degree twin are compared on the pixels where their renderings differ
-   (:func:`~mlrecon.track.twin.twin_costs`): the probe's asymmetric parts decide (``twin_check``).
+   (:func:`~mlrecon.track.twin.twin_costs`): the probe's asymmetric parts decide (``twin_check``). The test
+   is repeated at the ``twin_voters`` best refined poses near the best or its twin
+   (:func:`~mlrecon.track.twin.twin_votes`); the twin wins when the votes' margins sum in its favour, and
+   ``SearchResult.twin_votes`` keeps every vote so that a caller can ask whether they all agree.
 5. ``SearchResult.rival_score`` is the best score of a refined pose far from the best and from its twin:
    a caller rejects the search when a rival comes too close (the frame does not decide the pose).
 """
@@ -33,7 +36,7 @@ from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import render
 from mlrecon.track.divergence import backproject_mask
 from mlrecon.track.icg import ICGConfig, ICGTracker
-from mlrecon.track.twin import twin_costs, twin_pixels
+from mlrecon.track.twin import twin_pixels, twin_votes
 from mlrecon.track.view_model import ViewModel, view_pose
 
 OCCLUDED_COST = 1.0
@@ -49,7 +52,9 @@ class SearchResult:
     ``twin_margin``: how much more the twin costs than ``T`` in the twin test (NaN without it), and
     ``twin_pixels``: (all, visible) pixels telling ``T`` from its twin
     (:func:`~mlrecon.track.twin.twin_pixels`); ``tried``: every refined pose as (score, (4, 4) pose), in
-    the order tried."""
+    the order tried; ``twin_votes``: per voter of the twin test (:func:`~mlrecon.track.twin.twin_votes`),
+    how much more ``T``'s twin costs than ``T`` (negative: that voter prefers the twin) and its visible
+    differing pixels. ``twin_margin`` is the smallest vote (negative when the votes disagree)."""
 
     T: np.ndarray | None
     score: float
@@ -60,6 +65,7 @@ class SearchResult:
     twin_margin: float = float("nan")
     twin_pixels: tuple[int, int] = (0, 0)
     tried: list[tuple[float, np.ndarray]] = dataclasses.field(default_factory=list)
+    twin_votes: list[tuple[float, int]] = dataclasses.field(default_factory=list)
 
 
 def _rot_a_to_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -257,6 +263,9 @@ def global_search(
     occluded_contour: bool = True,
     axis_sweep_deg: tuple[float, ...] = (),
     point_stride: int = 2,
+    twin_voters: int = 5,
+    vote_m: float = 0.015,
+    vote_deg: float = 20.0,
 ) -> SearchResult:
     """Find the object's pose from its segmentation and the depth (see the module docstring).
 
@@ -305,6 +314,9 @@ def global_search(
         turns a pose about the axis, so coarse starts 30 degrees apart leave it tens of degrees off.
     point_stride : int
         The coarse cost of all hypotheses uses every ``point_stride``-th point of each view.
+    twin_voters : int
+        The twin test is run at this many of the best refined poses within ``vote_m`` metres and
+        ``vote_deg`` degrees of the best pose or its twin (1: at the best pose only, the older rule).
     refine_region : bool
         Use the tracker's region (colour contour) term in the full refinement too. Off by default: with
         the hand over much of the probe it drags even the true pose away (on the development scans, three
@@ -442,13 +454,26 @@ def global_search(
     best.tried = tried
     if best.T is not None and twin_check:
         # the whole-image score hardly tells the best pose from its 180-degree twin: let the pixels where
-        # the two differ (the probe's asymmetric parts) decide
-        T_twin = best.T @ flip
-        cost, cost_twin, n = twin_costs(mesh, best.T, T_twin, m, depth, K, color)
-        if n > 0 and cost_twin < cost:
+        # the two differ (the probe's asymmetric parts) decide, at several of the search's poses near it
+        votes = twin_votes(
+            mesh,
+            best.T,
+            tried,
+            m,
+            depth,
+            K,
+            color,
+            k=max(int(twin_voters), 1),
+            near_m=vote_m,
+            near_deg=vote_deg,
+        )
+        if sum(v for v, _n in votes) < 0:
+            T_twin = best.T @ flip
             score, iou, ds = render_score(mesh, T_twin, m, depth, K, color=color)
             best = SearchResult(T_twin, score, iou, ds, len(R), best.rival_score, tried=tried)
-        best.twin_margin = abs(cost_twin - cost)
+            votes = [(-v, n) for v, n in votes]
+        best.twin_votes = votes
+        best.twin_margin = min((v for v, _n in votes), default=float("nan"))
         T_fin = best.T
         assert T_fin is not None
         best.twin_pixels = twin_pixels(mesh, T_fin, T_fin @ flip, depth, K)

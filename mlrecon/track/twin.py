@@ -190,3 +190,130 @@ def twin_costs(
         ca = np.where(blind, (in_a != m[v, u]).astype(float), ca)
         cb = np.where(blind, (in_b != m[v, u]).astype(float), cb)
     return float(ca.mean()), float(cb.mean()), n
+
+
+FLIP = np.array([[-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+"""A turn of 180 degrees about the probe's long axis (z of {P}): a pose's twin is ``T @ FLIP``."""
+
+
+def twin_votes(
+    mesh: Mesh,
+    T: np.ndarray,
+    poses: list[tuple[float, np.ndarray]],
+    mask: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    color: np.ndarray | None = None,
+    *,
+    k: int = 5,
+    near_m: float = 0.015,
+    near_deg: float = 20.0,
+) -> list[tuple[float, int]]:
+    """The twin test (:func:`twin_costs`) repeated at the ``k`` best-scored of ``poses`` near ``T`` or its
+    twin: one pose's test decides on a margin that a pose error of a millimetre or two degrees can flip
+    (a mesh nearly symmetric under the half turn), several neighbouring poses of the same search that all
+    agree do not.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The model, metres.
+    T : ndarray
+        (4, 4) T_C_M, the pose the votes are for (its twin is ``T @ FLIP``).
+    poses : list of (float, ndarray)
+        (score, (4, 4) pose) pairs, e.g. a search's refined poses; those within ``near_m`` metres and
+        ``near_deg`` degrees of ``T`` or of ``T @ FLIP`` vote, the best-scored ``k`` of them.
+    mask, depth, K, color
+        As for :func:`twin_costs`.
+
+    Returns
+    -------
+    list of (float, int)
+        Per voter: how much more the twin of ``T`` costs than ``T`` by that voter's test (its cost
+        difference, signed: negative means the voter prefers the twin), and the voter's number of visible
+        differing pixels; best-scored voter first.
+    """
+    from mlrecon.geometry.transforms import rotation_angle
+
+    def near(X: np.ndarray, ref: np.ndarray) -> bool:
+        dt = float(np.linalg.norm(X[:3, 3] - ref[:3, 3]))
+        da = float(np.degrees(rotation_angle(ref[:3, :3].T @ X[:3, :3])))
+        return dt <= near_m and da <= near_deg
+
+    votes: list[tuple[float, int]] = []
+    for _score, X in sorted(poses, key=lambda p: -p[0]):
+        same = near(X, T)
+        if not same and not near(X, T @ FLIP):
+            continue
+        a, b, n = twin_costs(mesh, X, X @ FLIP, mask, depth, K, color)
+        votes.append(((b - a) if same else (a - b), n))
+        if len(votes) >= k:
+            break
+    return votes
+
+
+def half_turn_asymmetry(
+    mesh: Mesh, tol_m: float = 0.002, n_samples: int = 40000, seed: int = 0
+) -> tuple[float, float]:
+    """How much of the mesh changes under a turn of 180 degrees about z of {P} (the probe axis).
+
+    Samples ``n_samples`` points uniformly by area on the mesh, twice (independently), turns the second
+    set by the half turn and finds each turned point's nearest point of the first set.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The probe mesh in {P}, metres.
+    tol_m : float
+        A turned point farther than this from the mesh counts as differing (about the depth noise of an
+        RGB-D camera at arm's length, and the twin test's ``differ_m``).
+    n_samples : int
+        Points per sample set (the sampling's own spacing must stay well under ``tol_m``).
+    seed : int
+        Sampling seed.
+
+    Returns
+    -------
+    geometry, colour : float
+        Fractions of the surface area (0..1) whose turned copy is more than ``tol_m`` from the mesh, and
+        (0 for a mesh without face colours) whose colour differs from the nearest point's by more than 45
+        (sum of absolute RGB differences, the twin test's ``differ_rgb``).
+    """
+    from scipy.spatial import cKDTree
+
+    tri = mesh.triangles
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if len(tri) == 0 or area.sum() <= 0:
+        return 0.0, 0.0
+    rng = np.random.default_rng(seed)
+
+    def sample() -> tuple[np.ndarray, np.ndarray]:
+        i = rng.choice(len(tri), n_samples, p=area / area.sum())
+        s, r = np.sqrt(rng.random(n_samples)), rng.random(n_samples)
+        p = tri[i, 0] * (1 - s)[:, None] + tri[i, 1] * (s * (1 - r))[:, None] + tri[i, 2] * (s * r)[:, None]
+        return p, i
+
+    P, iP = sample()
+    Q, iQ = sample()
+    Q = Q @ FLIP[:3, :3].T
+    d, j = cKDTree(P).query(Q)
+    geometry = float(np.mean(d > tol_m))
+    colour = 0.0
+    if mesh.face_colors is not None:
+        c = mesh.face_colors.astype(np.float64)
+        colour = float(np.mean(np.abs(c[iQ] - c[iP[j]]).sum(axis=1) > 45.0))
+    return geometry, colour
+
+
+def looks_half_turn_symmetric(
+    mesh: Mesh, tol_m: float = 0.002, max_fraction: float = 0.005
+) -> tuple[bool, float, float]:
+    """Whether the camera cannot tell the mesh from its half-turned copy: under ``max_fraction`` of its
+    surface differs by more than ``tol_m`` in shape and under ``max_fraction`` in colour
+    (:func:`half_turn_asymmetry`). Returns (symmetric, geometry fraction, colour fraction).
+
+    ``max_fraction`` 0.5 %: the default generated probe's orientation ridge is 1.0 % of its surface in
+    shape (5 % in colour); the L14-5 STL has 0.05 % beyond 2 mm (its largest difference is 2.4 mm), which
+    the twin test cannot tell from a pose error of a millimetre or the sensor's noise."""
+    geo, col = half_turn_asymmetry(mesh, tol_m)
+    return geo < max_fraction and col < max_fraction, geo, col
