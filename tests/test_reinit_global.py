@@ -322,6 +322,7 @@ def test_an_undecided_twin_is_flagged_or_decided_by_the_last_trusted_pose(
     from mlrecon.track.global_search import SearchResult
 
     st, T_true = _stage_with_frame(cache)
+    st.params["polish_frames"] = 0  # the emitted poses are the search's, unpolished
     logged: list[str] = []
     st.context.log = logged.append
 
@@ -457,3 +458,23 @@ def test_a_close_rival_is_overruled_by_the_previous_search(
     assert not _pose(st.process("divergence", int(1.67e9), div)).valid  # disagrees with T_true
     answer(far)
     assert not _pose(st.process("divergence", int(5e9), div)).valid  # 3 s after: too long ago
+
+
+def test_polish_turns_a_pose_back_about_the_probe_axis(cache: Path) -> None:
+    # the search's depth-only refinement leaves a pose a few degrees off about the probe axis; the tracker's
+    # region term on the same frame turns it back; a polish that moves too far is dropped
+    from mlrecon.geometry.transforms import make_T, so3_exp
+    from mlrecon.track.global_search import polish
+
+    vm = cached_view_model(make_linear_probe(), cache, n_views=500)
+    sc = TestScene(hand=False)
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.1, 0.2, 0.3])), np.random.default_rng(0))
+    off = f.T_C_P @ make_T(so3_exp(np.radians([0.0, 0.0, 6.0])), np.zeros(3))
+
+    def deg(T: np.ndarray) -> float:
+        return float(np.degrees(rotation_angle(T[:3, :3].T @ f.T_C_P[:3, :3])))
+
+    T, moved = polish(vm, sc.K, off, f.color, f.depth)
+    assert moved and deg(T) < 3.0 and np.linalg.norm(T[:3, 3] - f.T_C_P[:3, 3]) < 0.003
+    T, moved = polish(vm, sc.K, off, f.color, f.depth, max_deg=0.5)
+    assert not moved and np.array_equal(T, off)

@@ -13,7 +13,7 @@ from mlrecon.render.rasterizer import render
 from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose, Scalar
 from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, register_stage
 from mlrecon.stages.detect import TWIN_REASON
-from mlrecon.track.global_search import SearchResult, global_search, render_score, rival_score
+from mlrecon.track.global_search import SearchResult, global_search, polish, render_score, rival_score
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
 from mlrecon.track.twin import looks_half_turn_symmetric
 from mlrecon.track.view_model import cached_view_model
@@ -197,6 +197,19 @@ class GlobalReinit(Stage):
             min=0.0,
             max=1.0,
         ),
+        "polish_frames": Param(
+            int,
+            3,
+            "tracking calls with depth and region on the frame polish an accepted pose (0: off)",
+            min=0,
+        ),
+        "polish_min_visible": Param(
+            float, 0.4, "polish only where this fraction of the probe's rendered pixels is visible", min=0.0
+        ),
+        "polish_max_m": Param(
+            float, 0.01, "a polish moving the pose farther than this is dropped, m", min=0.0
+        ),
+        "polish_max_deg": Param(float, 10.0, "... or turning it by more than this, degrees", min=0.0),
         "d_min": Param(float, 0.1, "nearest valid depth, metres", min=0.0),
         "d_max": Param(float, 2.0, "farthest valid depth, metres", min=0.0),
     }
@@ -229,6 +242,8 @@ class GlobalReinit(Stage):
         self.last_result: SearchResult | None = None
         self.last_reason = ""
         self.previous: tuple[int, np.ndarray] | None = None  # the last search's best pose (score passed)
+        self._frame: tuple[np.ndarray, np.ndarray] | None = None  # colour and depth of the searched frame
+        self.last_polished = False
 
     def _prior(self, t: int) -> tuple[np.ndarray, bool] | None:
         """The trusted pose (4, 4) and whether its twin was decided, if it is recent enough at ``t``."""
@@ -249,13 +264,32 @@ class GlobalReinit(Stage):
         return Pose.missing()
 
     def _emit(self, T: np.ndarray, decided: bool) -> Pose:
+        """The emitted pose: ``T`` polished on its frame (:func:`~mlrecon.track.global_search.polish`)
+        where ``polish_frames`` > 0, the frame has colour and at least ``polish_min_visible`` of the
+        probe is visible."""
         self.decided_now = decided
+        n = int(self.pv["polish_frames"])
+        self.last_polished = False
+        if n > 0 and self._frame is not None and self.K is not None:
+            color, depth = self._frame
+            if visible_fraction(self.mesh, T, depth, self.K) >= float(self.pv["polish_min_visible"]):
+                T, self.last_polished = polish(
+                    self.vm,
+                    self.K,
+                    T,
+                    color,
+                    depth,
+                    frames=n,
+                    max_m=float(self.pv["polish_max_m"]),
+                    max_deg=float(self.pv["polish_max_deg"]),
+                )
         return Pose(T)
 
     def search(self, t: int) -> Pose:
         m, c, d = self.masks.get(t), self.colors.get(t), self.depths.get(t)
         if self.K is None or not isinstance(m, Image) or not isinstance(d, Image):
             return Pose.missing()
+        self._frame = (c.data, np.asarray(d.data, np.float64)) if isinstance(c, Image) else None
         res = global_search(
             self.vm,
             self.mesh,

@@ -478,3 +478,55 @@ def global_search(
         assert T_fin is not None
         best.twin_pixels = twin_pixels(mesh, T_fin, T_fin @ flip, depth, K)
     return best
+
+
+def polish(
+    vm: ViewModel,
+    K: np.ndarray,
+    T: np.ndarray,
+    color: np.ndarray,
+    depth: np.ndarray,
+    *,
+    frames: int = 3,
+    max_m: float = 0.01,
+    max_deg: float = 10.0,
+) -> tuple[np.ndarray, bool]:
+    """Refine an accepted search pose on its own frame with the tracker's full terms (depth and the colour
+    region term) for ``frames`` tracking calls.
+
+    The search refines on depth only (with the hand over the probe the region term can drag a pose far
+    away), which leaves the pose a few degrees off about the probe axis, where depth hardly constrains it
+    and the silhouette (region term) does. A polished pose that moved more than ``max_m`` metres or
+    ``max_deg`` degrees from ``T`` is the region term being dragged, not a polish: ``T`` is kept.
+
+    Parameters
+    ----------
+    vm : ViewModel
+        The probe's sparse view model.
+    K : ndarray
+        (3, 3) intrinsics.
+    T : ndarray
+        (4, 4) T_C_M, the search's pose.
+    color : ndarray
+        (H, W, 3) uint8 RGB of the frame.
+    depth : ndarray
+        (H, W) metres.
+
+    Returns
+    -------
+    T_polished : ndarray
+        (4, 4), ``T`` itself where the polish moved too far.
+    moved : bool
+        Whether the polished pose was kept.
+    """
+    tr = ICGTracker(vm, K, ICGConfig(use_region=True, min_valid_fraction=0.0, min_valid_points=0))
+    tr.reset(T, color)
+    X = T
+    d32 = np.asarray(depth, np.float32)
+    for _ in range(max(int(frames), 0)):
+        X = tr.track(color, d32).T
+    dt = float(np.linalg.norm(X[:3, 3] - T[:3, 3]))
+    da = float(np.degrees(rotation_angle(T[:3, :3].T @ X[:3, :3])))
+    if dt > max_m or da > max_deg:
+        return np.asarray(T, float), False
+    return np.asarray(X, float), True
