@@ -478,3 +478,32 @@ def test_polish_turns_a_pose_back_about_the_probe_axis(cache: Path) -> None:
     assert moved and deg(T) < 3.0 and np.linalg.norm(T[:3, 3] - f.T_C_P[:3, 3]) < 0.003
     T, moved = polish(vm, sc.K, off, f.color, f.depth, max_deg=0.5)
     assert not moved and np.array_equal(T, off)
+
+
+def test_a_track_started_undecided_is_decided_when_its_twin_test_wins(
+    cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a flagged track of an asymmetric mesh: once the tracked pose beats its twin at two consistent checks
+    # in a row (the ridge came into view), the track is decided (twin 1) and so is its prior; the twin of
+    # the truth never is
+    import mlrecon.stages.reinit as reinit
+    from mlrecon.stages.reinit import FLIP
+    from mlrecon.track.global_search import SearchResult
+
+    div = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True, True, "tracker has no pose")
+    ok = DivergenceCheck(np.zeros(3), np.zeros(3), 0.01, 0.1, False, True, "consistent")
+    for raw, decided in ((0, True), (1, False)):
+        st, T_true = _stage_with_frame(cache, (1.0, 1.33, 1.67, 2.0))
+        st.params["polish_frames"] = 0
+        T_raw = T_true @ FLIP if raw else T_true
+        res = SearchResult(T_raw, 0.8, 0.9, 0.9, 1, 0.0, 0.3, (60, 3))  # the ridge hidden at the search
+        monkeypatch.setattr(reinit, "global_search", lambda *a, r=res, **k: r)
+        monkeypatch.setattr(reinit, "visible_fraction", lambda *a, **k: 0.9)
+        out = list(st.process("divergence", int(1e9), div))
+        assert out[1].payload.value == 0.0
+        flags = []
+        for t in (int(1.33e9), int(1.67e9), int(2e9)):
+            st.process("pose", t, Pose(T_raw))
+            flags += [o.payload.value for o in st.process("divergence", t, ok) if o.port == "twin"]
+        assert flags == ([1.0] if decided else [])
+        assert st.track_decided is decided and st.trusted is not None and st.trusted[2] is decided

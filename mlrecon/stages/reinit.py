@@ -15,7 +15,7 @@ from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, regi
 from mlrecon.stages.detect import TWIN_REASON
 from mlrecon.track.global_search import SearchResult, global_search, polish, render_score, rival_score
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
-from mlrecon.track.twin import looks_half_turn_symmetric
+from mlrecon.track.twin import looks_half_turn_symmetric, twin_costs
 from mlrecon.track.view_model import cached_view_model
 
 
@@ -88,7 +88,9 @@ class GlobalReinit(Stage):
     the axis) and flagged: the optional ``twin`` output says, with every valid pose, 1 (twin decided) or 0
     (undecided: the pose or its 180-degree twin, a mirrored ultrasound image plane). The position is right
     either way. A track that started from an undecided pose gives an undecided prior: it keeps later
-    re-initialisations on the same twin (continuity) but never makes them decided. A mesh that looks the
+    re-initialisations on the same twin (continuity) but never makes them decided; the track becomes
+    decided (``twin`` 1 at that check) once its raw pose beats its twin in the twin test at
+    ``confirm_checks`` consistent checks in a row (the differing parts came into view). A mesh that looks the
     same turned half a turn about its axis (:func:`~mlrecon.track.twin.looks_half_turn_symmetric`,
     measured once at setup and said once in the log) never decides the twin from the camera: its poses
     are all flagged unless a decided prior exists."""
@@ -210,6 +212,13 @@ class GlobalReinit(Stage):
             float, 0.01, "a polish moving the pose farther than this is dropped, m", min=0.0
         ),
         "polish_max_deg": Param(float, 10.0, "... or turning it by more than this, degrees", min=0.0),
+        "confirm_checks": Param(
+            int,
+            2,
+            "a track started undecided is decided once its raw pose wins the twin test at this many "
+            "consistent checks in a row (0: never)",
+            min=0,
+        ),
         "d_min": Param(float, 0.1, "nearest valid depth, metres", min=0.0),
         "d_max": Param(float, 2.0, "farthest valid depth, metres", min=0.0),
     }
@@ -244,6 +253,7 @@ class GlobalReinit(Stage):
         self.previous: tuple[int, np.ndarray] | None = None  # the last search's best pose (score passed)
         self._frame: tuple[np.ndarray, np.ndarray] | None = None  # colour and depth of the searched frame
         self.last_polished = False
+        self.confirm_run = 0  # consistent checks in a row whose twin test chose the undecided track's pose
 
     def _prior(self, t: int) -> tuple[np.ndarray, bool] | None:
         """The trusted pose (4, 4) and whether its twin was decided, if it is recent enough at ``t``."""
@@ -258,6 +268,23 @@ class GlobalReinit(Stage):
         dt = float(np.linalg.norm(T[:3, 3] - T_prev[:3, 3]))
         da = float(np.degrees(rotation_angle(T_prev[:3, :3].T @ T[:3, :3])))
         return dt <= float(self.pv["agree_m"]) and da <= float(self.pv["agree_deg"])
+
+    def _confirm(self, t: int, T: np.ndarray) -> bool:
+        """Whether a track with an undecided twin is decided at the consistent check ``t``: the twin test
+        (:func:`~mlrecon.track.twin.twin_costs`) at its raw pose ``T`` (4, 4) chose it over its twin by
+        ``twin_min_margin`` on at least ``twin_min_pixels`` pixels at ``confirm_checks`` checks in a row
+        (never for a half-turn-symmetric mesh)."""
+        n_checks = int(self.pv["confirm_checks"])
+        m, c, d = self.masks.get(t), self.colors.get(t), self.depths.get(t)
+        if self.symmetric or n_checks <= 0 or self.K is None:
+            return False
+        if not isinstance(m, Image) or not isinstance(d, Image):
+            return False
+        color = c.data if isinstance(c, Image) else None
+        own, twin, n = twin_costs(self.mesh, T, T @ FLIP, m.data != 0, d.data, self.K, color)
+        won = n >= int(self.pv["twin_min_pixels"]) and twin - own >= float(self.pv["twin_min_margin"])
+        self.confirm_run = self.confirm_run + 1 if won else 0
+        return self.confirm_run >= n_checks
 
     def _refuse(self, reason: str) -> Pose:
         self.last_reason = reason
@@ -374,12 +401,18 @@ class GlobalReinit(Stage):
         if port == "divergence":
             if not payload.diverged:
                 raw = self.raws.get(t)
+                out: list[Out] = []
                 if payload.valid and isinstance(raw, Pose) and raw.valid:
                     self.consistent_run += 1
+                    if not self.track_decided and self._confirm(t, np.asarray(raw.T, float)):
+                        self.track_decided = True
+                        self.context.log(f"t={t * 1e-9:.2f} s: the track's 180-degree twin is decided now")
+                        out.append(Out("twin", t, Scalar(1.0, "twin_decided")))
                     if self.consistent_run >= int(self.pv["prior_min_checks"]):
                         self.trusted = (t, np.asarray(raw.T, float), self.track_decided)
-                return []
+                return out
             self.consistent_run = 0
+            self.confirm_run = 0
             if payload.reason == TWIN_REASON:
                 self.trusted = None  # the pose it came from was the twin
             pose = self.search(t)
