@@ -323,6 +323,7 @@ def test_an_undecided_twin_is_flagged_or_decided_by_the_last_trusted_pose(
 
     st, T_true = _stage_with_frame(cache)
     st.params["polish_frames"] = 0  # the emitted poses are the search's, unpolished
+    st.params["emit_undecided"] = "always"
     logged: list[str] = []
     st.context.log = logged.append
 
@@ -382,11 +383,18 @@ def test_an_undecided_twin_is_flagged_or_decided_by_the_last_trusted_pose(
         "divergence", int(2e9), DivergenceCheck(np.zeros(3), np.zeros(3), 0.0, 0.1, True, True, TWIN_REASON)
     )
     assert st.trusted is None
-    # emit_undecided off: the older rule, no pose
-    st.params["emit_undecided"] = False
+    # 'symmetric' (the default): an asymmetric mesh whose differing parts are hidden waits for a frame
+    # that decides (no pose); one whose view renders the twins the same gets a flagged pose
+    st.params["emit_undecided"] = "symmetric"
     answer(T_true @ FLIP, 3)
     assert not _pose(st.process("divergence", int(2e9), div)).valid
     assert st.last_reason == "twin undecided"
+    res = SearchResult(T_true, 0.8, 0.9, 0.9, 1, 0.0, float("nan"), (5, 5))
+    monkeypatch.setattr(reinit, "global_search", lambda *a, **k: res)
+    pose, decided = flag(int(2e9))
+    assert pose.valid and decided == 0.0
+    st.params["emit_undecided"] = "never"
+    assert not _pose(st.process("divergence", int(2e9), div)).valid
 
 
 def test_a_half_turn_symmetric_mesh_never_decides_its_twin(
@@ -495,6 +503,7 @@ def test_a_track_started_undecided_is_decided_when_its_twin_test_wins(
     for raw, decided in ((0, True), (1, False)):
         st, T_true = _stage_with_frame(cache, (1.0, 1.33, 1.67, 2.0))
         st.params["polish_frames"] = 0
+        st.params["emit_undecided"] = "always"
         T_raw = T_true @ FLIP if raw else T_true
         res = SearchResult(T_raw, 0.8, 0.9, 0.9, 1, 0.0, 0.3, (60, 3))  # the ridge hidden at the search
         monkeypatch.setattr(reinit, "global_search", lambda *a, r=res, **k: r)

@@ -83,10 +83,13 @@ class GlobalReinit(Stage):
     twin).
 
     **An undecided twin.** When the score and rival rules pass but neither the frame nor a decided prior
-    decides the twin, the pose is emitted anyway (``emit_undecided``, if at least ``undecided_min_visible``
-    of the probe's rendered pixels are visible: with most of the probe hidden the search also errs about
-    the axis) and flagged: the optional ``twin`` output says, with every valid pose, 1 (twin decided) or 0
-    (undecided: the pose or its 180-degree twin, a mirrored ultrasound image plane). The position is right
+    decides the twin, the pose is emitted anyway where no later frame could decide better
+    (``emit_undecided`` 'symmetric': a half-turn-symmetric mesh, or a view where the pose and its twin
+    render the same; 'always': also where the differing parts are hidden or the votes disagree), if at
+    least ``undecided_min_visible`` of the probe's rendered pixels are visible (with most of the probe
+    hidden the search also errs about the axis), and flagged: the optional ``twin`` output says, with
+    every valid pose, 1 (twin decided) or 0 (undecided: the pose or its 180-degree twin, a mirrored
+    ultrasound image plane). The position is right
     either way. A track that started from an undecided pose gives an undecided prior: it keeps later
     re-initialisations on the same twin (continuity) but never makes them decided; the track becomes
     decided (``twin`` 1 at that check) once its raw pose beats its twin in the twin test at
@@ -190,7 +193,12 @@ class GlobalReinit(Stage):
             int, 5, "the twin test runs at this many of the search's best poses; all must agree", min=1
         ),
         "emit_undecided": Param(
-            bool, True, "emit a pose whose 180-degree twin is undecided, flagged 0 on the twin output"
+            str,
+            "symmetric",
+            "emit a pose whose 180-degree twin is undecided, flagged 0 on the twin output: 'symmetric' "
+            "where no frame can decide (a half-turn-symmetric mesh, or a view where the twins render the "
+            "same), 'always', or 'never'",
+            choices=("symmetric", "always", "never"),
         ),
         "undecided_min_visible": Param(
             float,
@@ -363,7 +371,9 @@ class GlobalReinit(Stage):
                 return self._refuse("twin against the prior")
             return self._emit(T, True)
         if keep is None:
-            if not bool(self.pv["emit_undecided"]):
+            mode = str(self.pv["emit_undecided"])
+            same_view = res.twin_pixels[0] < min_px  # none of the parts that differ faces the camera
+            if mode == "never" or (mode == "symmetric" and not (self.symmetric or same_view)):
                 return self._refuse("twin undecided")
             d32 = np.asarray(d.data, np.float64)
             vis = visible_fraction(self.mesh, T, d32, self.K)
