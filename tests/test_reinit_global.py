@@ -516,3 +516,24 @@ def test_a_track_started_undecided_is_decided_when_its_twin_test_wins(
             flags += [o.payload.value for o in st.process("divergence", t, ok) if o.port == "twin"]
         assert flags == ([1.0] if decided else [])
         assert st.track_decided is decided and st.trusted is not None and st.trusted[2] is decided
+
+
+def test_a_polish_that_lowers_the_rendered_score_is_dropped(
+    cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # the polish's region term can be dragged by the hand: a polished pose that renders worse than the
+    # search's pose is not emitted; one that renders as well or better is
+    import mlrecon.stages.reinit as reinit
+    from mlrecon.geometry.transforms import make_T, so3_exp
+    from mlrecon.track.global_search import SearchResult
+
+    st, T_true = _stage_with_frame(cache)
+    turned = T_true @ make_T(so3_exp(np.radians([0.0, 0.0, 8.0])), np.array([0.003, 0.0, 0.0]))
+    div = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True, True, "tracker has no pose")
+    monkeypatch.setattr(reinit, "visible_fraction", lambda *a, **k: 0.9)
+    for search, polished, emitted in ((T_true, turned, T_true), (turned, T_true, T_true)):
+        res = SearchResult(search, 0.8, 0.9, 0.9, 1, 0.0, 0.3, (60, 50))
+        monkeypatch.setattr(reinit, "global_search", lambda *a, r=res, **k: r)
+        monkeypatch.setattr(reinit, "polish", lambda *a, X=polished, **k: (X, True))
+        pose = _pose(st.process("divergence", int(1e9), div))
+        assert np.allclose(pose.T, emitted) and st.last_polished == (emitted is polished)

@@ -220,6 +220,12 @@ class GlobalReinit(Stage):
             float, 0.01, "a polish moving the pose farther than this is dropped, m", min=0.0
         ),
         "polish_max_deg": Param(float, 10.0, "... or turning it by more than this, degrees", min=0.0),
+        "polish_max_score_drop": Param(
+            float,
+            0.01,
+            "a polished pose whose rendered score is lower than the search's by more than this is dropped",
+            min=0.0,
+        ),
         "confirm_checks": Param(
             int,
             2,
@@ -259,7 +265,9 @@ class GlobalReinit(Stage):
         self.last_result: SearchResult | None = None
         self.last_reason = ""
         self.previous: tuple[int, np.ndarray] | None = None  # the last search's best pose (score passed)
-        self._frame: tuple[np.ndarray, np.ndarray] | None = None  # colour and depth of the searched frame
+        self._frame: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (
+            None  # the searched colour, depth, mask
+        )
         self.last_polished = False
         self.confirm_run = 0  # consistent checks in a row whose twin test chose the undecided track's pose
 
@@ -301,14 +309,16 @@ class GlobalReinit(Stage):
     def _emit(self, T: np.ndarray, decided: bool) -> Pose:
         """The emitted pose: ``T`` polished on its frame (:func:`~mlrecon.track.global_search.polish`)
         where ``polish_frames`` > 0, the frame has colour and at least ``polish_min_visible`` of the
-        probe is visible."""
+        probe is visible, and the polished pose's rendered score is at most ``polish_max_score_drop``
+        under ``T``'s (the region term dragged by the hand lowers it: on the development scans the two
+        polishes that turned a pose 5-9 degrees away from the truth lost 0.03-0.06)."""
         self.decided_now = decided
         n = int(self.pv["polish_frames"])
         self.last_polished = False
         if n > 0 and self._frame is not None and self.K is not None:
-            color, depth = self._frame
+            color, depth, mask = self._frame
             if visible_fraction(self.mesh, T, depth, self.K) >= float(self.pv["polish_min_visible"]):
-                T, self.last_polished = polish(
+                X, moved = polish(
                     self.vm,
                     self.K,
                     T,
@@ -318,13 +328,20 @@ class GlobalReinit(Stage):
                     max_m=float(self.pv["polish_max_m"]),
                     max_deg=float(self.pv["polish_max_deg"]),
                 )
+                if moved:
+                    s0 = render_score(self.mesh, T, mask, depth, self.K, color=color)[0]
+                    s1 = render_score(self.mesh, X, mask, depth, self.K, color=color)[0]
+                    if s1 >= s0 - float(self.pv["polish_max_score_drop"]):
+                        T, self.last_polished = X, True
         return Pose(T)
 
     def search(self, t: int) -> Pose:
         m, c, d = self.masks.get(t), self.colors.get(t), self.depths.get(t)
         if self.K is None or not isinstance(m, Image) or not isinstance(d, Image):
             return Pose.missing()
-        self._frame = (c.data, np.asarray(d.data, np.float64)) if isinstance(c, Image) else None
+        self._frame = None
+        if isinstance(c, Image):
+            self._frame = (c.data, np.asarray(d.data, np.float64), np.asarray(m.data) != 0)
         res = global_search(
             self.vm,
             self.mesh,
