@@ -240,15 +240,18 @@ def test_twin_pixels_and_the_twin_decision() -> None:
     assert not twin_decided(res(0.3, (60, 5)), 0.1, 10)  # the ridge is under the hand
     # the mesh looks the same as its twin from here: a coin flip, not a decision
     assert not twin_decided(res(float("nan"), (3, 0)), 0.1, 10)
-    # votes of the search's neighbouring poses: decided only when all pick the same twin by the margin,
-    # each over enough visible pixels
+    # votes of the search's neighbouring poses: decided only when all that see enough differing pixels
+    # pick the same twin by the margin
     voted = res(0.2, (60, 50))
     voted.twin_votes = [(0.3, 50), (0.2, 40)]
     assert twin_decided(voted, 0.1, 10)
     voted.twin_votes = [(0.3, 50), (-0.05, 40)]  # one neighbour prefers the twin
     assert not twin_decided(voted, 0.1, 10)
-    voted.twin_votes = [(0.3, 50), (0.3, 5)]  # one neighbour's differing pixels are hidden
-    assert not twin_decided(voted, 0.1, 10)
+    voted.twin_votes = [(0.3, 50), (-0.3, 5)]  # a neighbour that sees 5 differing pixels abstains
+    assert twin_decided(voted, 0.1, 10, voter_min_pixels=10)
+    assert not twin_decided(voted, 0.1, 10, voter_min_pixels=5)
+    voted.twin_votes = [(0.3, 5)]  # no vote counts
+    assert not twin_decided(voted, 0.1, 10, voter_min_pixels=10)
 
 
 def test_twin_votes_of_neighbouring_poses() -> None:

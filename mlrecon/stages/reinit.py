@@ -19,19 +19,20 @@ from mlrecon.track.twin import looks_half_turn_symmetric, twin_costs
 from mlrecon.track.view_model import cached_view_model
 
 
-def twin_decided(res: SearchResult, min_margin: float, min_pixels: int) -> bool:
+def twin_decided(res: SearchResult, min_margin: float, min_pixels: int, voter_min_pixels: int = 10) -> bool:
     """Whether the frame decides the search's 180-degree twin: at least ``min_pixels`` pixels that tell the
     pose from its twin are visible, and every vote of the twin test (``res.twin_votes``, the test at the
-    search's best poses near it; ``res.twin_margin`` alone without votes) picks the same twin by at least
-    ``min_margin`` over at least ``min_pixels`` visible pixels. Otherwise the twin is *undecided*: the parts
+    search's best poses near it; ``res.twin_margin`` alone without votes) that sees at least
+    ``voter_min_pixels`` differing pixels of its own (the others abstain) picks the same twin by at least
+    ``min_margin``. Otherwise the twin is *undecided*: the parts
     that tell the twins apart are hidden (by the hand), the costs are too close, a pose error of a degree
     or two flips the test, or the mesh looks the same as its twin from here (under ``min_pixels``
     differing pixels: a coin flip, not a decision)."""
     n_all, n_visible = res.twin_pixels
     if n_all < min_pixels or n_visible < min_pixels:
         return False
-    votes = res.twin_votes or [(res.twin_margin, n_visible)]
-    return all(bool(v >= min_margin) and n >= min_pixels for v, n in votes)
+    votes = [(v, n) for v, n in (res.twin_votes or [(res.twin_margin, n_visible)]) if n >= voter_min_pixels]
+    return bool(votes) and all(bool(v >= min_margin) for v, _n in votes)
 
 
 FLIP = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
@@ -191,6 +192,9 @@ class GlobalReinit(Stage):
         ),
         "twin_voters": Param(
             int, 5, "the twin test runs at this many of the search's best poses; all must agree", min=1
+        ),
+        "twin_voter_min_pixels": Param(
+            int, 10, "a twin vote with fewer differing pixels of its own abstains", min=0
         ),
         "emit_undecided": Param(
             str,
@@ -383,7 +387,8 @@ class GlobalReinit(Stage):
         keep = None if prior is None else twin_by_prior(T, prior[0], float(self.pv["prior_max_deg"]))
         prior_decided = prior is not None and prior[1]
         min_margin, min_px = float(self.pv["twin_min_margin"]), int(self.pv["twin_min_pixels"])
-        if not self.symmetric and twin_decided(res, min_margin, min_px):
+        voter_px = int(self.pv["twin_voter_min_pixels"])
+        if not self.symmetric and twin_decided(res, min_margin, min_px, voter_px):
             if keep is False and prior_decided:
                 return self._refuse("twin against the prior")
             return self._emit(T, True)
