@@ -531,6 +531,7 @@ def test_a_polish_that_lowers_the_rendered_score_is_dropped(
     from mlrecon.track.global_search import SearchResult
 
     st, T_true = _stage_with_frame(cache)
+    st.params["polish_frames"] = 3
     turned = T_true @ make_T(so3_exp(np.radians([0.0, 0.0, 8.0])), np.array([0.003, 0.0, 0.0]))
     div = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True, True, "tracker has no pose")
     monkeypatch.setattr(reinit, "visible_fraction", lambda *a, **k: 0.9)

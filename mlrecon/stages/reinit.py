@@ -213,8 +213,9 @@ class GlobalReinit(Stage):
         ),
         "polish_frames": Param(
             int,
-            3,
-            "tracking calls with depth and region on the frame polish an accepted pose (0: off)",
+            0,
+            "tracking calls with depth and region on the frame polish an accepted pose (0: off; 3 halves "
+            "the median re-init error but did not improve the tracked accuracy, docs/reinit.md)",
             min=0,
         ),
         "polish_min_visible": Param(
