@@ -3,6 +3,8 @@ tracker holds on to it."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from mlrecon.geometry.transforms import make_T, rotation_angle, so3_exp
@@ -111,3 +113,61 @@ def test_the_hand_holds_the_turn_about_the_axis_when_the_head_is_hidden(probe_vm
         worst[attached] = max(err)
     assert worst[True] < 2.0
     assert worst[False] > 2.0 * worst[True]
+
+
+def test_a_reset_with_depth_seeds_the_hand_at_once(probe_vm) -> None:  # type: ignore[no-untyped-def]
+    """With the depth of the reset frame the hand is attached from the first frame on (the frames right
+    after a re-initialisation under a hand are the ones that need it); without it nothing is learned yet;
+    and the seeded points lie on the hand box, not on the phantom."""
+    rng = np.random.default_rng(4)
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.15, 0.0])), rng)
+    cfg = ICGConfig(motion_filter=True, min_support_fraction=0.08, occlusion_m=0.01, attached=True)
+    plain = ICGTracker(probe_vm, sc.K, cfg)
+    plain.reset(f.T_C_P, f.color)
+    assert plain.attached is not None and len(plain.attached.points()[0]) == 0
+    seeded = ICGTracker(probe_vm, sc.K, cfg)
+    seeded.reset(f.T_C_P, f.color, f.depth)
+    assert seeded.attached is not None
+    p, _, w = seeded.attached.points()
+    assert len(p) > 50 and np.all(w > 0)
+    hand_c = 0.5 * (sc.hand.vertices.min(axis=0) + sc.hand.vertices.max(axis=0))
+    hand_s = sc.hand.vertices.max(axis=0) - sc.hand.vertices.min(axis=0)
+    assert np.percentile(_box_distance(p, hand_c, hand_s), 95) < 0.003
+    off = ICGTracker(probe_vm, sc.K, dataclasses.replace(cfg, attached_seed_votes=0.0))
+    off.reset(f.T_C_P, f.color, f.depth)
+    assert off.attached is not None and len(off.attached.points()[0]) == 0
+
+
+def test_the_hand_learns_only_where_the_probe_alone_fixes_the_turn(probe_vm) -> None:  # type: ignore[no-untyped-def]
+    """The learning gate is the rotation std of the probe's own evidence: in plain view it is about a
+    degree; with the head under the hand it is over twice that and the attached surface (seeded, so its
+    own points would make the posterior look sure) learns nothing more."""
+    rng = np.random.default_rng(5)
+    sc = TestScene()
+    poses = sc.sweep(12, rng, length_m=0.02)
+    cfg = ICGConfig(
+        motion_filter=True,
+        min_support_fraction=0.08,
+        occlusion_m=0.01,
+        attached=True,
+        attached_learn_sigma_rot=np.radians(2.0),
+    )
+    tr = ICGTracker(probe_vm, sc.K, cfg)
+    f0 = sc.render(poses[0], rng)
+    tr.reset(f0.T_C_P, f0.color, f0.depth)
+    f1 = sc.render(poses[1], rng)
+    r = tr.track(f1.color, f1.depth)
+    r_clear = r.probe_rotation_sigma
+    assert r.valid and np.degrees(r_clear) < 1.5
+    assert tr.attached is not None
+    before = tr.attached.weight.copy()
+    sigmas = []
+    for T in poses[2:]:
+        f, vis = cover_probe(sc.render(T, rng), sc.K, 0.6, start=0.4, rim=1)
+        r = tr.track(f.color, f.depth)
+        assert r.valid
+        sigmas.append(r.probe_rotation_sigma)
+    assert min(sigmas) > max(cfg.attached_learn_sigma_rot, 2.0 * r_clear)
+    # no learning frame: the weights only decay on learning frames, so nothing has changed but the carving
+    assert np.all(tr.attached.weight <= before + 1e-9)

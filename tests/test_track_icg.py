@@ -3,10 +3,12 @@ tracking a synthetic sweep (accuracy) and a vanished probe (lost, no exception).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from mlrecon.geometry.transforms import make_T, rotation_angle, se3_exp, so3_exp
 from mlrecon.render.mesh import make_box
@@ -17,8 +19,10 @@ from mlrecon.track.icg import (
     centred_step,
     contour_posterior,
     depth_system,
+    line_pixels,
     projection_jacobian,
 )
+from mlrecon.track.projection import splat_depth
 from mlrecon.track.testscene import TestScene, cover_probe
 from mlrecon.track.view_model import cached_view_model, view_model_key
 
@@ -156,7 +160,12 @@ def test_a_probe_three_quarters_hidden_stays_tracked(probe_vm) -> None:  # type:
         frames.append(f)
         vis.append(v)
     assert max(vis) < 0.26  # three quarters of the probe hidden
-    cfg = ICGConfig(motion_filter=True, min_support_fraction=0.08, occlusion_m=0.01)
+    # cover_probe's cover has the probe's own outline (plus a pixel): the region term's lines that cross
+    # it follow that outline, which a real hand's does not have and drop_occluded_lines drops; this test is
+    # about the support rule and the depth term
+    cfg = ICGConfig(
+        motion_filter=True, min_support_fraction=0.08, occlusion_m=0.01, drop_occluded_lines=False
+    )
     tr = ICGTracker(probe_vm, sc.K, cfg)
     tr.reset(frames[0].T_C_P, frames[0].color)
     for f in frames[1:]:
@@ -192,9 +201,10 @@ def test_motion_filter_follows_a_twist_about_the_axis(probe_vm) -> None:  # type
     base = sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.15, 0.0]))
     turn = [make_T(so3_exp(np.array([0.0, 0.0, np.radians(2.0 * k)])), np.zeros(3)) for k in range(16)]
     frames = [cover_probe(sc.render(base @ R, rng), sc.K, 0.75, rim=1)[0] for R in turn]
-    tr = ICGTracker(
-        probe_vm, sc.K, ICGConfig(motion_filter=True, min_support_fraction=0.08, occlusion_m=0.01)
+    cfg = ICGConfig(  # drop_occluded_lines off: see test_a_probe_three_quarters_hidden_stays_tracked
+        motion_filter=True, min_support_fraction=0.08, occlusion_m=0.01, drop_occluded_lines=False
     )
+    tr = ICGTracker(probe_vm, sc.K, cfg)
     tr.reset(frames[0].T_C_P, frames[0].color)
     for f in frames[1:]:
         r = tr.track(f.color, f.depth, dt=1.0 / 30.0)
@@ -205,3 +215,59 @@ def test_motion_filter_follows_a_twist_about_the_axis(probe_vm) -> None:  # type
     assert np.degrees(np.linalg.norm(tr.velocity[3:5])) < 8.0
     tr.forget_motion()
     assert not np.any(tr.velocity)
+
+
+def test_splat_depth_averages_the_points_near_each_pixel() -> None:
+    K = np.array([[500.0, 0, 50], [0, 500.0, 40], [0, 0, 1]])
+    p = np.array([[0.0, 0.0, 0.5], [0.0, 0.0, 0.4], [0.02, 0.01, 0.5]])
+    z, (r0, c0) = splat_depth(p, K, (80, 100), 2)
+    # the first two share pixel (50, 40): their mean, whatever the order
+    assert z[40 - r0, 50 - c0] == pytest.approx(0.45)
+    z2, o2 = splat_depth(p[::-1], K, (80, 100), 2)
+    assert o2 == (r0, c0) and np.allclose(z, z2, equal_nan=True)
+    # the third one (pixel (70, 50)) alone fills its 5 x 5 square, and its 9 x 9 one where nothing else does
+    assert np.allclose(z[50 - r0 - 2 : 50 - r0 + 3, 70 - c0 - 2 : 70 - c0 + 3], 0.5)
+    assert z[50 - r0, 70 - c0 + 4] == pytest.approx(0.5)
+    assert np.isinf(z[45 - r0, 60 - c0])  # 10 pixels from every point
+    empty, _ = splat_depth(np.zeros((0, 3)), K, (80, 100), 2)
+    assert empty.size == 0
+
+
+def test_region_lines_across_a_finger_are_dropped(probe_vm) -> None:  # type: ignore[no-untyped-def]
+    """A finger over the probe, just inside one edge of its silhouette: counted as background, its skin
+    pulls the contour inwards on that side; with ``drop_occluded_lines`` those lines are dropped and the
+    ones left are unbiased."""
+    rng = np.random.default_rng(7)
+    sc = TestScene(hand=False)
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.2, 0.0])), rng)
+    vv, uu = np.nonzero(f.mask)
+    # the finger: probe pixels 2-9 px inside the silhouette, on one side of its axis, in an axial band
+    inner = ndimage.distance_transform_edt(f.mask)
+    a_u, a_v = np.mean(uu), np.mean(vv)
+    d_u, d_v = np.linalg.svd(np.column_stack([uu - a_u, vv - a_v]), full_matrices=False)[2]
+    along = (uu - a_u) * d_u[0] + (vv - a_v) * d_u[1]
+    side = (uu - a_u) * d_v[0] + (vv - a_v) * d_v[1]
+    sel = (inner[vv, uu] >= 2) & (inner[vv, uu] <= 9) & (side > 0) & (np.abs(along) < 0.25 * np.ptp(along))
+    finger = np.zeros_like(f.mask)
+    finger[vv[sel], uu[sel]] = True
+    assert finger.sum() > 50
+    color, depth = f.color.copy(), f.depth.copy()
+    color[finger] = (214, 160, 128)
+    depth[finger] -= 0.02
+    cfg = ICGConfig(occlusion_m=0.01, motion_filter=True)
+    result = {}
+    for drop in (False, True):
+        tr = ICGTracker(probe_vm, sc.K, dataclasses.replace(cfg, drop_occluded_lines=drop))
+        tr.reset(f.T_C_P, f.color)  # histograms from the frame without the finger
+        sp, _sn, cp, cn = tr._view_points(f.T_C_P)
+        c, e, mean, _var, ok, _n = tr._region_system(color, cp, cn, 1.0, depth, sp)
+        ui, vi, inside = line_pixels(c, e, cfg.line_half, 1.0, depth.shape)
+        near = np.abs(np.arange(-cfg.line_half, cfg.line_half + 1)) <= cfg.occluder_reach_px
+        crosses = np.any(finger[vi, ui] & inside & near, axis=1)
+        result[drop] = (mean, ok, crosses)
+    mean, ok, crosses = result[False]
+    assert np.sum(ok & crosses) >= 5
+    assert np.mean(mean[ok & crosses]) < -1.0  # pulled inwards
+    mean_d, ok_d, crosses_d = result[True]
+    assert not np.any(ok_d & crosses_d)
+    assert abs(np.median(mean_d[ok_d])) < 0.5 and np.sum(ok_d) > 0.5 * np.sum(ok)

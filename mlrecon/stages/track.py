@@ -338,7 +338,7 @@ class ICGTrackStage(TrackerStage):
     def reset_to(self, T: np.ndarray, color: np.ndarray | None, depth: np.ndarray | None) -> None:
         if self.K is None:
             return
-        self._ensure().reset(T, color)
+        self._ensure().reset(T, color, depth)
         self.last_tracked_t = None
 
     def stop_tracking(self) -> None:

@@ -86,7 +86,15 @@ class AttachedSurface:
         flat = np.ravel_multi_index(tuple(ijk[ok].T), tuple(self.shape)) if np.any(ok) else np.zeros(0, int)
         return flat, ok
 
-    def update(self, T_C_M: np.ndarray, depth: np.ndarray, K: np.ndarray, dt: float) -> None:
+    def update(
+        self,
+        T_C_M: np.ndarray,
+        depth: np.ndarray,
+        K: np.ndarray,
+        dt: float,
+        votes: float = 1.0,
+        stride: int | None = None,
+    ) -> None:
         """Learn from one frame whose pose ``T_C_M`` (4, 4) is trusted.
 
         Parameters
@@ -99,6 +107,11 @@ class AttachedSurface:
             (3, 3) intrinsics.
         dt : float
             Seconds since the previous update (for the decay).
+        votes : float
+            Weight each voxel hit in this frame gets (1 per frame; ``min_weight`` makes one frame's
+            surface attached at once).
+        stride : int, optional
+            Pixel step of the depth sampled (default ``cfg.stride``).
         """
         c = self.cfg
         f = 0.5 ** (max(dt, 0.0) / c.half_life_s)
@@ -106,7 +119,7 @@ class AttachedSurface:
         self.sum_p *= f
         self.sum_n *= f
         self._carve(T_C_M, depth, K)
-        pc, nc = self._measured_points(T_C_M, depth, K)
+        pc, nc = self._measured_points(T_C_M, depth, K, c.stride if stride is None else stride)
         if len(pc) == 0:
             return
         R, t = T_C_M[:3, :3], T_C_M[:3, 3]
@@ -124,12 +137,12 @@ class AttachedSurface:
             return
         # one vote per voxel and frame, whatever the number of pixels in it
         v, first = np.unique(flat, return_index=True)
-        self.weight[v] += 1.0
-        self.sum_p[v] += pm[ok][first]
-        self.sum_n[v] += nm[ok][first]
+        self.weight[v] += votes
+        self.sum_p[v] += votes * pm[ok][first]
+        self.sum_n[v] += votes * nm[ok][first]
 
     def _measured_points(
-        self, T_C_M: np.ndarray, depth: np.ndarray, K: np.ndarray
+        self, T_C_M: np.ndarray, depth: np.ndarray, K: np.ndarray, stride: int
     ) -> tuple[np.ndarray, np.ndarray]:
         """Camera-frame points (N, 3) and unit normals (N, 3, facing the camera) of the depth pixels in the
         image box of the model's bounds, every ``stride`` pixels."""
@@ -139,7 +152,7 @@ class AttachedSurface:
         if np.any(cc[:, 2] <= 1e-3):
             return np.zeros((0, 3)), np.zeros((0, 3))
         u, v = project(K, cc).T
-        s = max(int(self.cfg.stride), 1)
+        s = max(int(stride), 1)
         u0, u1 = max(int(u.min()), 1), min(int(np.ceil(u.max())), W - 2)
         v0, v1 = max(int(v.min()), 1), min(int(np.ceil(v.max())), H - 2)
         if u1 <= u0 or v1 <= v0:

@@ -41,8 +41,8 @@ import dataclasses
 import numpy as np
 
 from mlrecon.geometry.transforms import se3_exp, skew, so3_log
-from mlrecon.track.attached import AttachedSurface
-from mlrecon.track.projection import depth_under, project
+from mlrecon.track.attached import AttachedConfig, AttachedSurface
+from mlrecon.track.projection import depth_under, project, splat_depth
 from mlrecon.track.view_model import ViewModel
 
 
@@ -58,6 +58,16 @@ class ICGConfig:
     changes by about ``accel_sigma * dt`` between frames), ``pose_sigma_*`` (rad, m per frame) an extra
     random walk of the pose, ``velocity_sigma_*`` (rad/s, m/s) the uncertainty of the
     velocity after a reset, ``data_information_scale`` the factor on the data's Gauss-Newton information.
+
+    Attached surface (``attached``, :mod:`mlrecon.track.attached`): its points have depth noise
+    ``attached_sigma_m``; a frame teaches it when at least ``attached_learn_fraction`` of the checkable
+    probe points have support and the rotation std that the probe's own evidence gives in that frame is
+    under ``attached_learn_sigma_rot`` (rad); ``attached_stride`` is the pixel step of that learning;
+    :meth:`ICGTracker.reset` with a depth frame seeds it from that frame at every pixel with
+    ``attached_seed_votes`` votes (0: no seeding). ``drop_occluded_lines``: the region term drops the
+    correspondence lines that cross a surface nearer than the probe (a finger over its edge) within
+    ``occluder_reach_px`` pixels of the contour point (the probe's depth there: its sparse surface points,
+    each filling a square of ``splat_radius_px``).
     """
 
     n_passes: int = 4
@@ -86,8 +96,13 @@ class ICGConfig:
     attached: bool = False
     attached_sigma_m: float = 0.004
     attached_learn_fraction: float = 0.6
-    attached_learn_sigma_rot: float = 0.052
+    attached_learn_sigma_rot: float = 0.07
     attached_settle_s: float = 0.0
+    attached_stride: int = 3
+    attached_seed_votes: float = 8.0
+    drop_occluded_lines: bool = True
+    occluder_reach_px: float = 2.0
+    splat_radius_px: int = 5
     hist_bits: int = 4
     hist_learning_rate: float = 0.2
     min_valid_fraction: float = 0.3
@@ -107,6 +122,7 @@ class TrackResult:
     n_depth: int
     n_region: int
     rotation_sigma: float = float("nan")
+    probe_rotation_sigma: float = float("nan")
 
 
 def depth_correspondences(
@@ -226,6 +242,21 @@ class ColorHistograms:
         return f / (f + g)
 
 
+def line_pixels(
+    centers: np.ndarray, normals2: np.ndarray, half: int, scale: float, shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels of correspondence lines: (N, 2*half+1) column, row (clipped into the image) and whether the
+    sample lies within the image, for line centres and unit normals (N, 2) (pixels), samples ``scale``
+    pixels apart, in an image of ``shape`` (H, W)."""
+    H, W = shape
+    s = np.arange(-half, half + 1, dtype=np.float64) * scale
+    pts = centers[:, None, :] + s[None, :, None] * normals2[:, None, :]
+    ui = np.rint(pts[..., 0]).astype(np.int64)
+    vi = np.rint(pts[..., 1]).astype(np.int64)
+    inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+    return np.clip(ui, 0, W - 1), np.clip(vi, 0, H - 1), inside
+
+
 def sample_lines(
     color: np.ndarray, centers: np.ndarray, normals2: np.ndarray, half: int, scale: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -249,13 +280,8 @@ def sample_lines(
     inside : ndarray
         (N, 2*half+1) bool, sample within the image.
     """
-    H, W = color.shape[:2]
-    s = np.arange(-half, half + 1, dtype=np.float64) * scale
-    pts = centers[:, None, :] + s[None, :, None] * normals2[:, None, :]
-    ui = np.rint(pts[..., 0]).astype(np.int64)
-    vi = np.rint(pts[..., 1]).astype(np.int64)
-    inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-    rgb = color[np.clip(vi, 0, H - 1), np.clip(ui, 0, W - 1)]
+    ui, vi, inside = line_pixels(centers, normals2, half, scale, color.shape[:2])
+    rgb = color[vi, ui]
     rgb[~inside] = 0
     return rgb, inside
 
@@ -371,7 +397,9 @@ class ICGTracker:
         self.attached: AttachedSurface | None = None
         if self.cfg.attached:
             sp = view_model.surface_points.reshape(-1, 3)
-            self.attached = AttachedSurface(sp[:: max(len(sp) // 20000, 1)])
+            self.attached = AttachedSurface(
+                sp[:: max(len(sp) // 20000, 1)], AttachedConfig(stride=self.cfg.attached_stride)
+            )
 
     def _initial_covariance(self) -> np.ndarray:
         """(12, 12) covariance of the filter state (pose deviation, velocity) after a reset."""
@@ -389,15 +417,21 @@ class ICGTracker:
     def tracking(self) -> bool:
         return self.T is not None
 
-    def reset(self, T_C_M: np.ndarray, color: np.ndarray | None = None) -> None:
+    def reset(
+        self, T_C_M: np.ndarray, color: np.ndarray | None = None, depth: np.ndarray | None = None
+    ) -> None:
         """Start tracking from ``T_C_M`` (4, 4), with no motion; with ``color`` (H, W, 3) the histograms
-        are rebuilt."""
+        are rebuilt; with ``depth`` (H, W) the attached surface learns this frame at once
+        (``attached_seed_votes``): with the hand over most of the probe the first frames after a
+        re-initialisation are the ones that need it, and the usual learning gate would wait for them."""
         self.T = np.asarray(T_C_M, float).copy()
         self.since_reset_s = 0.0
         self.forget_motion()
         if color is not None:
             self.hist = ColorHistograms(self.cfg.hist_bits)
             self._update_histograms(color, rate=1.0)
+        if depth is not None and self.attached is not None and self.cfg.attached_seed_votes > 0:
+            self.attached.update(self.T, np.asarray(depth), self.K, 0.0, self.cfg.attached_seed_votes, 1)
 
     def lose(self) -> None:
         """Stop tracking (wait for a re-initialisation)."""
@@ -440,9 +474,18 @@ class ICGTracker:
         self.hist.update(fg, bg, rate)
 
     def _region_system(
-        self, color: np.ndarray, cp: np.ndarray, cn: np.ndarray, scale: float, depth: np.ndarray | None = None
+        self,
+        color: np.ndarray,
+        cp: np.ndarray,
+        cn: np.ndarray,
+        scale: float,
+        depth: np.ndarray | None = None,
+        surface: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
-        """Correspondence lines of one pass: centres, normals, mean, variance, validity, count."""
+        """Correspondence lines of one pass: centres, normals, mean, variance, validity, count. With
+        ``depth``, contour points behind a nearer measurement give no line; with ``surface`` too (the view's
+        surface points (N, 3) in the camera frame), lines with a sample on a surface nearer than the probe
+        there are dropped (``drop_occluded_lines``, :meth:`_lines_over_occluders`)."""
         c, e, ok = self._contour_lines(cp, cn)
         H, W = color.shape[:2]
         ok &= (c[:, 0] >= 0) & (c[:, 0] < W) & (c[:, 1] >= 0) & (c[:, 1] < H)
@@ -459,10 +502,40 @@ class ICGTracker:
             m, v = contour_posterior(pf, scale)
             # lines with a flat posterior carry no information
             informative = v < (0.25 * (self.cfg.line_half * scale) ** 2)
+            if depth is not None and surface is not None and self.cfg.drop_occluded_lines:
+                informative &= ~self._lines_over_occluders(c[ok], e[ok], scale, depth, surface)
             mean[ok], var[ok] = m, v
             idx = np.flatnonzero(ok)
             ok[idx[~informative]] = False
         return c, e, mean, var, ok, int(np.sum(ok))
+
+    def _lines_over_occluders(
+        self,
+        centers: np.ndarray,
+        normals2: np.ndarray,
+        scale: float,
+        depth: np.ndarray,
+        surface: np.ndarray,
+    ) -> np.ndarray:
+        """(N,) bool: correspondence lines with a sample on a surface nearer than the probe there (a finger
+        over the probe's edge). Such a sample is neither probe nor background, and counted as background
+        it pulls the contour inwards, on the hand's side only: the pose turns about the probe's axis. The
+        probe's own depth along the line comes from the view's surface points (N, 3, camera frame)
+        splatted into a coarse depth image."""
+        ui, vi, inside = line_pixels(centers, normals2, self.cfg.line_half, scale, depth.shape)
+        z_model, (r0, c0) = splat_depth(surface, self.K, depth.shape, self.cfg.splat_radius_px)
+        rr, cc = vi - r0, ui - c0
+        within = inside & (rr >= 0) & (rr < z_model.shape[0]) & (cc >= 0) & (cc < z_model.shape[1])
+        # only where the probe is: a nearer surface beyond its silhouette is background, rightly
+        z_ref = np.full(ui.shape, -np.inf)
+        zm = z_model[rr[within], cc[within]]
+        z_ref[within] = np.where(np.isfinite(zm), zm, -np.inf)
+        z = depth[vi, ui]
+        # only an occluder near the contour point moves the contour's estimate much: farther out on a long
+        # line (the coarse passes) it would drop nearly every line of a probe that the hand half covers
+        half = self.cfg.line_half
+        near = np.abs(np.arange(-half, half + 1) * scale) <= self.cfg.occluder_reach_px
+        return np.any(near & (z > 0) & (z < z_ref - self.cfg.occlusion_m), axis=1)
 
     def _attached_correspondences(
         self,
@@ -548,6 +621,7 @@ class ICGTracker:
             T_pred, prior, P_pred = self.T.copy(), np.zeros((6, 6)), np.zeros((12, 12))
         T = T_pred.copy()
         H_data = np.zeros((6, 6))
+        H_probe_c = np.zeros((6, 6))
         attached_pts = self.attached.points() if self.attached is not None else None
         for k in range(cfg.n_passes):
             radius = cfg.depth_radii_m[min(k, len(cfg.depth_radii_m) - 1)]
@@ -556,12 +630,13 @@ class ICGTracker:
             q, ok, _, _ = depth_correspondences(sp, sn, depth, self.K, radius, cfg.occlusion_m)
             n_d = int(np.sum(ok))
             if use_region:
-                c0, e0, mu, var, rok, n_r = self._region_system(color, cp, cn, scale, depth)
+                c0, e0, mu, var, rok, n_r = self._region_system(color, cp, cn, scale, depth, sp)
             # model points in the model frame of this pass's view, kept fixed across the iterations
             Tinv_R, Tinv_t = T[:3, :3].T, -T[:3, :3].T @ T[:3, 3]
             sp_m, sn_m = sp[ok] @ Tinv_R.T + Tinv_t, sn[ok] @ Tinv_R.T
             q_ok = q[ok]
             w_d = np.ones(len(q_ok))
+            n_probe = len(q_ok)
             if attached_pts is not None:
                 (a_p, a_n), a_q, aw = self._attached_correspondences(attached_pts, T, depth, radius)
                 sp_m, sn_m = np.vstack([sp_m, a_p]), np.vstack([sn_m, a_n])
@@ -576,12 +651,17 @@ class ICGTracker:
                 R, t = T[:3, :3], T[:3, 3]
                 H = np.zeros((6, 6))
                 g = np.zeros(6)
+                H_att = np.zeros((6, 6))
                 if n_d:
                     p = sp_m @ R.T + t
                     n = sn_m @ R.T
-                    Hd, gd = depth_system(p, n, q_ok, cfg.depth_sigma_m, w_d)
+                    Hd, gd = depth_system(p[:n_probe], n[:n_probe], q_ok[:n_probe], cfg.depth_sigma_m)
                     H += Hd
                     g += gd
+                    if n_d > n_probe:
+                        a = slice(n_probe, None)
+                        H_att, ga = depth_system(p[a], n[a], q_ok[a], cfg.depth_sigma_m, w_d[a])
+                        g += ga
                 if use_region and n_r:
                     pc = cp_m @ R.T + t
                     if np.all(pc[:, 2] > 1e-3):
@@ -593,10 +673,13 @@ class ICGTracker:
                         g += (J * wr[:, None]).T @ r
                 if n_d == 0 and n_r == 0:
                     break
+                H_probe = H.copy()  # the probe's own evidence, without what it learned of the hand
+                H += H_att
                 if centred:
                     # the camera-frame system in the twist about the model centre (model axes)
                     A = centred_adjoint(T, c_m)
                     H_data = A.T @ H @ A
+                    H_probe_c = A.T @ H_probe @ A
                     e = centred_deviation(T, T_pred, c_m)
                     d = -np.linalg.solve(H_data + lam + prior, A.T @ g + prior @ e)
                     T = se3_exp(A @ d) @ T
@@ -617,6 +700,13 @@ class ICGTracker:
             and n_ok >= cfg.min_support_fraction * n_pts
         )
         sigma_rot = float("nan")
+        # how well this frame's probe evidence alone fixes the rotation: the attached surface learns only
+        # from poses the probe itself pins down (learning from a pose that the hand's own points hold
+        # would carry an error in the hand model on into the hand model)
+        probe_sigma_rot = float("nan")
+        if centred:
+            cov_probe = np.linalg.inv(H_probe_c + lam)
+            probe_sigma_rot = float(np.sqrt(max(np.linalg.eigvalsh(cov_probe[3:, 3:])[-1], 0.0)))
         if valid:
             if cfg.motion_filter:
                 self._correct(T, T_pred, P_pred, H_data, dt)
@@ -625,13 +715,13 @@ class ICGTracker:
             self.since_reset_s += dt
             settled = self.since_reset_s >= cfg.attached_settle_s
             if self.attached is not None and settled and frac >= cfg.attached_learn_fraction:
-                if not sigma_rot > cfg.attached_learn_sigma_rot:  # nan (no filter) learns too
+                if not probe_sigma_rot > cfg.attached_learn_sigma_rot:  # nan (no centred step) learns too
                     self.attached.update(T, depth, self.K, dt)
             if cfg.use_region:
                 self._update_histograms(color, cfg.hist_learning_rate)
         else:
             self.T = None
-        return TrackResult(T, valid, frac, occ_frac, n_d, n_r, sigma_rot)
+        return TrackResult(T, valid, frac, occ_frac, n_d, n_r, sigma_rot, probe_sigma_rot)
 
     def rotation_sigma(self) -> float:
         """Posterior standard deviation of the pose's rotation along its least certain axis, radians

@@ -4,6 +4,7 @@ depth term (:mod:`mlrecon.track.icg`) and the attached surface (:mod:`mlrecon.tr
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 
 
 def project(K: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -46,3 +47,52 @@ def depth_under(
     zm = np.zeros(N)
     zm[inside] = depth[vi[inside], ui[inside]]
     return ui, vi, zm, inside
+
+
+def splat_depth(
+    p: np.ndarray, K: np.ndarray, shape: tuple[int, int], radius_px: int
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """A coarse depth image of a sparse point set (a view's visible surface points): at each pixel the
+    mean depth of the points that project within ``radius_px`` pixels of it (within twice that where
+    none does).
+
+    Parameters
+    ----------
+    p : ndarray
+        (N, 3) camera-frame points (z > 0), metres.
+    K : ndarray
+        (3, 3) intrinsics.
+    shape : (int, int)
+        (H, W) of the image the points project into.
+    radius_px : int
+        Half side of the square round each pixel, pixels (about the points' spacing in the image).
+
+    Returns
+    -------
+    z : ndarray
+        (h, w) depth over the bounding box of the points' squares, metres, ``inf`` where no point reaches.
+    origin : (int, int)
+        (row, column) of ``z[0, 0]`` in the image.
+    """
+    H, W = shape
+    if len(p) == 0:
+        return np.full((0, 0), np.inf), (0, 0)
+    uv = np.rint(project(K, p)).astype(np.int64)
+    r = int(radius_px)
+    c0, r0 = max(int(uv[:, 0].min()) - 2 * r, 0), max(int(uv[:, 1].min()) - 2 * r, 0)
+    c1, r1 = min(int(uv[:, 0].max()) + 2 * r + 1, W), min(int(uv[:, 1].max()) + 2 * r + 1, H)
+    if c1 <= c0 or r1 <= r0:
+        return np.full((0, 0), np.inf), (0, 0)
+    keep = (uv[:, 0] >= c0) & (uv[:, 0] < c1) & (uv[:, 1] >= r0) & (uv[:, 1] < r1)
+    idx = (uv[keep, 1] - r0) * (c1 - c0) + (uv[keep, 0] - c0)
+    n_px = (r1 - r0) * (c1 - c0)
+    zsum = np.bincount(idx, weights=p[keep, 2], minlength=n_px).reshape(r1 - r0, c1 - c0)
+    count = np.bincount(idx, minlength=n_px).reshape(r1 - r0, c1 - c0).astype(np.float64)
+    z = np.full(zsum.shape, np.inf)
+    # box sums (separable filters); the near square wins where it has points
+    for size in (4 * r + 1, 2 * r + 1):
+        s_ = ndimage.uniform_filter(zsum, size=size, mode="constant")
+        c_ = ndimage.uniform_filter(count, size=size, mode="constant")
+        has = c_ > 0.5 / size**2
+        z[has] = s_[has] / c_[has]
+    return z, (r0, c0)
