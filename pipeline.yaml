@@ -33,7 +33,7 @@ stages:
     inputs: {divergence: /probe/divergence, mask: /probe/mask, color: /camera/color,
              depth: /camera/depth, calibration: /camera/calibration,
              pose: /probe/pose/raw}   # the last trusted pose decides a 180-degree twin the frame cannot
-    outputs: {pose: /probe/pose/reinit}
+    outputs: {pose: /probe/pose/reinit, twin: /probe/pose/reinit/twin}   # twin: 1 decided, 0 undecided (a half-turn-symmetric probe)
 
   - name: refine
     uses: refine.pose_refiner       # or refine.kalman | refine.median | refine.mean | refine.one_euro | refine.none
