@@ -7,7 +7,6 @@ from typing import Any
 
 import numpy as np
 
-from mlrecon.geometry.transforms import make_T, so3_exp
 from mlrecon.render.mesh import bounding_box_dims
 from mlrecon.render.rasterizer import render
 from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose
@@ -20,7 +19,7 @@ from mlrecon.track.divergence import (
     visual_centroid,
 )
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
-from mlrecon.track.twin import looks_half_turn_symmetric, twin_costs
+from mlrecon.track.twin import FLIP, looks_half_turn_symmetric, twin_costs
 
 TWIN_REASON = "the 180-degree twin fits better"
 
@@ -88,7 +87,6 @@ class DivergenceDetector(Stage):
         self.colors = TimeBuffer(16)
         self.done: set[int] = set()
         self.twin_wins = 0
-        self.flip = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
         self.twin_check = bool(self.pv["twin_check"])
         if self.twin_check:
             symmetric, geo, col = looks_half_turn_symmetric(self.mesh)
@@ -106,7 +104,7 @@ class DivergenceDetector(Stage):
         c = self.colors.get(t)
         color = c.data if isinstance(c, Image) else None
         T = np.asarray(pose.T, float)
-        own, twin, n = twin_costs(self.mesh, T, T @ self.flip, mask != 0, depth, self.K, color)
+        own, twin, n = twin_costs(self.mesh, T, T @ FLIP, mask != 0, depth, self.K, color)
         won = n >= int(self.pv["twin_min_pixels"]) and own - twin > float(self.pv["twin_margin"])
         self.twin_wins = self.twin_wins + 1 if won else 0
         if self.twin_wins >= int(self.pv["twin_checks"]):

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from mlrecon.geometry.transforms import make_T, rotation_angle, so3_exp
+from mlrecon.geometry.transforms import rotation_angle
 from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import render
 from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose, Scalar
@@ -15,7 +15,7 @@ from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, regi
 from mlrecon.stages.detect import TWIN_REASON
 from mlrecon.track.global_search import SearchResult, global_search, polish, render_score, rival_score
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
-from mlrecon.track.twin import looks_half_turn_symmetric, twin_costs
+from mlrecon.track.twin import FLIP, looks_half_turn_symmetric, twin_costs
 from mlrecon.track.view_model import cached_view_model
 
 
@@ -33,10 +33,6 @@ def twin_decided(res: SearchResult, min_margin: float, min_pixels: int, voter_mi
         return False
     votes = [(v, n) for v, n in (res.twin_votes or [(res.twin_margin, n_visible)]) if n >= voter_min_pixels]
     return bool(votes) and all(bool(v >= min_margin) for v, _n in votes)
-
-
-FLIP = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
-"""A turn of 180 degrees about the probe's long axis (z of {P}): a pose's twin is ``T @ FLIP``."""
 
 
 def visible_fraction(

@@ -36,7 +36,7 @@ from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import render
 from mlrecon.track.divergence import backproject_mask
 from mlrecon.track.icg import ICGConfig, ICGTracker
-from mlrecon.track.twin import twin_pixels, twin_votes
+from mlrecon.track.twin import FLIP, twin_pixels, twin_votes
 from mlrecon.track.view_model import ViewModel, view_pose
 
 OCCLUDED_COST = 1.0
@@ -226,11 +226,10 @@ def rival_score(
 ) -> float:
     """Best score among ``tried`` (score, (4, 4) pose) pairs whose pose differs from ``T`` and from ``T``'s
     180-degree twin about z by more than ``min_m`` metres or ``min_deg`` degrees (0 if none)."""
-    flip = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
     out = 0.0
     for score, X in tried:
         far = True
-        for ref in (T, T @ flip):
+        for ref in (T, T @ FLIP):
             dt = float(np.linalg.norm(X[:3, 3] - ref[:3, 3]))
             da = float(np.degrees(rotation_angle(ref[:3, :3].T @ X[:3, :3])))
             far &= dt > min_m or da > min_deg
@@ -416,7 +415,6 @@ def global_search(
         use_region=refine_region and color is not None, min_valid_fraction=0.0, min_valid_points=0
     )
     best = SearchResult(None, 0.0, 0.0, 0.0, len(R))
-    flip = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
 
     def refine_and_score(T0: np.ndarray) -> tuple[float, np.ndarray]:
         nonlocal best
@@ -444,7 +442,7 @@ def global_search(
         # turn (face width and thickness swapped) often fits the coarse scores better than the truth
         for T_turn in turns:
             _, T_a = refine_and_score(T_c @ T_turn)
-            refine_and_score(T_a @ flip)
+            refine_and_score(T_a @ FLIP)
     if best.T is not None and axis_sweep_deg:
         T_best = best.T
         for a in axis_sweep_deg:
@@ -468,7 +466,7 @@ def global_search(
             near_deg=vote_deg,
         )
         if sum(v for v, _n in votes) < 0:
-            T_twin = best.T @ flip
+            T_twin = best.T @ FLIP
             score, iou, ds = render_score(mesh, T_twin, m, depth, K, color=color)
             best = SearchResult(T_twin, score, iou, ds, len(R), best.rival_score, tried=tried)
             votes = [(-v, n) for v, n in votes]
@@ -476,7 +474,7 @@ def global_search(
         best.twin_margin = min((v for v, _n in votes), default=float("nan"))
         T_fin = best.T
         assert T_fin is not None
-        best.twin_pixels = twin_pixels(mesh, T_fin, T_fin @ flip, depth, K)
+        best.twin_pixels = twin_pixels(mesh, T_fin, T_fin @ FLIP, depth, K)
     return best
 
 
