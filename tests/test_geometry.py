@@ -67,3 +67,14 @@ def test_look_at_points_z_axis_at_target() -> None:
     T = tf.look_at([0, 0, 1], [0, 0, 0], [0, 1, 0])
     assert np.allclose(T[:3, 2], [0, 0, -1])
     assert np.allclose(tf.transform_points(tf.invert(T), np.array([[0, 0, 0.0]])), [[0, 0, 1]])
+
+
+def test_pose_difference_gives_metres_and_degrees() -> None:
+    from mlrecon.geometry.transforms import make_T, pose_difference, so3_exp
+
+    A = make_T(so3_exp(np.array([0.3, -0.2, 0.1])), np.array([0.1, 0.2, 0.3]))
+    B = A @ make_T(so3_exp(np.array([0.0, np.radians(30.0), 0.0])), np.zeros(3))
+    B[:3, 3] += np.array([0.03, 0.0, -0.04])
+    dt, da = pose_difference(A, B)
+    assert dt == pytest.approx(0.05) and da == pytest.approx(30.0)
+    assert pose_difference(B, A) == pytest.approx((dt, da))

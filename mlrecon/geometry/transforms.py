@@ -47,6 +47,13 @@ def rotation_angle(R: np.ndarray) -> np.ndarray:
     return np.linalg.norm(so3_log(R), axis=-1)
 
 
+def pose_difference(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
+    """How far apart two poses (4, 4) are: the distance of their origins (metres) and the angle of the
+    rotation between them (degrees)."""
+    dt = float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+    return dt, float(np.degrees(rotation_angle(B[:3, :3].T @ A[:3, :3])))
+
+
 def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     """Rotation matrix (..., 3, 3) -> unit quaternion (..., 4) as (x, y, z, w), w >= 0."""
     R = np.asarray(R, float)

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from mlrecon.geometry.transforms import rotation_angle
+from mlrecon.geometry.transforms import pose_difference, rotation_angle
 from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import render
 from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose, Scalar
@@ -282,8 +282,7 @@ class GlobalReinit(Stage):
     def _agree(self, T: np.ndarray, T_prev: np.ndarray) -> bool:
         """Whether two searches' best poses (4, 4) are the same hypothesis: within ``agree_m`` and
         ``agree_deg``."""
-        dt = float(np.linalg.norm(T[:3, 3] - T_prev[:3, 3]))
-        da = float(np.degrees(rotation_angle(T_prev[:3, :3].T @ T[:3, :3])))
+        dt, da = pose_difference(T, T_prev)
         return dt <= float(self.pv["agree_m"]) and da <= float(self.pv["agree_deg"])
 
     def _confirm(self, t: int, T: np.ndarray) -> bool:

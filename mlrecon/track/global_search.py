@@ -31,7 +31,7 @@ import dataclasses
 import numpy as np
 from scipy import ndimage
 
-from mlrecon.geometry.transforms import make_T, rotation_angle, so3_exp
+from mlrecon.geometry.transforms import make_T, pose_difference, so3_exp
 from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import render
 from mlrecon.track.divergence import backproject_mask
@@ -230,8 +230,7 @@ def rival_score(
     for score, X in tried:
         far = True
         for ref in (T, T @ FLIP):
-            dt = float(np.linalg.norm(X[:3, 3] - ref[:3, 3]))
-            da = float(np.degrees(rotation_angle(ref[:3, :3].T @ X[:3, :3])))
+            dt, da = pose_difference(X, ref)
             far &= dt > min_m or da > min_deg
         if far:
             out = max(out, score)
@@ -523,8 +522,7 @@ def polish(
     d32 = np.asarray(depth, np.float32)
     for _ in range(max(int(frames), 0)):
         X = tr.track(color, d32).T
-    dt = float(np.linalg.norm(X[:3, 3] - T[:3, 3]))
-    da = float(np.degrees(rotation_angle(T[:3, :3].T @ X[:3, :3])))
+    dt, da = pose_difference(X, T)
     if dt > max_m or da > max_deg:
         return np.asarray(T, float), False
     return np.asarray(X, float), True

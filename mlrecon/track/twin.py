@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mlrecon.geometry.transforms import pose_difference
 from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import RenderResult, render
 
@@ -233,11 +234,9 @@ def twin_votes(
         difference, signed: negative means the voter prefers the twin), and the voter's number of visible
         differing pixels; best-scored voter first.
     """
-    from mlrecon.geometry.transforms import rotation_angle
 
     def near(X: np.ndarray, ref: np.ndarray) -> bool:
-        dt = float(np.linalg.norm(X[:3, 3] - ref[:3, 3]))
-        da = float(np.degrees(rotation_angle(ref[:3, :3].T @ X[:3, :3])))
+        dt, da = pose_difference(X, ref)
         return dt <= near_m and da <= near_deg
 
     votes: list[tuple[float, int]] = []
