@@ -288,6 +288,21 @@ def test_half_turn_symmetry_of_meshes() -> None:
     assert not looks_half_turn_symmetric(Mesh(box.vertices, box.faces, colors))[0]
 
 
+def test_half_turn_symmetry_is_measured_once_per_mesh(monkeypatch: pytest.MonkeyPatch) -> None:
+    """reinit.global and detect.divergence both ask at set-up: the second asks the cache."""
+    from mlrecon.render.mesh import make_box
+    from mlrecon.track import twin
+
+    box = make_box((0.03, 0.02, 0.11), (0.0, 0.0, -0.05))
+    first = twin.looks_half_turn_symmetric(box)
+
+    def fail(*_a: object, **_k: object) -> tuple[float, float]:
+        raise AssertionError("measured again")
+
+    monkeypatch.setattr(twin, "half_turn_asymmetry", fail)
+    assert twin.looks_half_turn_symmetric(make_box((0.03, 0.02, 0.11), (0.0, 0.0, -0.05))) == first
+
+
 def test_twin_by_prior() -> None:
     from mlrecon.geometry.transforms import make_T, so3_exp
     from mlrecon.stages.reinit import FLIP, twin_by_prior

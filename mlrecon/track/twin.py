@@ -9,6 +9,8 @@ and compares each rendering with the observation there, so the asymmetric parts 
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 
 from mlrecon.geometry.transforms import pose_difference
@@ -314,5 +316,15 @@ def looks_half_turn_symmetric(
     ``max_fraction`` 0.5 %: the default generated probe's orientation ridge is 1.0 % of its surface in
     shape (5 % in colour); the L14-5 STL has 0.05 % beyond 2 mm (its largest difference is 2.4 mm), which
     the twin test cannot tell from a pose error of a millimetre or the sensor's noise."""
-    geo, col = half_turn_asymmetry(mesh, tol_m)
+    h = hashlib.sha256(mesh.sha256().encode())
+    if mesh.face_colors is not None:
+        h.update(np.ascontiguousarray(mesh.face_colors).tobytes())
+    key = (h.hexdigest(), float(tol_m))
+    if key not in _ASYMMETRY:  # reinit.global and detect.divergence both ask, at set-up, of the same mesh
+        _ASYMMETRY[key] = half_turn_asymmetry(mesh, tol_m)
+    geo, col = _ASYMMETRY[key]
     return geo < max_fraction and col < max_fraction, geo, col
+
+
+_ASYMMETRY: dict[tuple[str, float], tuple[float, float]] = {}
+""":func:`half_turn_asymmetry` of the meshes asked about, by content hash (vertices, faces, colours)."""
