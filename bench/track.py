@@ -302,16 +302,16 @@ def twin_errors(est: Any, truth: Any) -> dict[str, float]:
         poses nearer the truth as their twin.
     """
     from mlrecon.eval.poses import interpolate_truth
-    from mlrecon.geometry.transforms import make_T, rotation_angle, so3_exp
+    from mlrecon.geometry.transforms import rotation_angle
+    from mlrecon.track.twin import FLIP
 
     Tt, ok = interpolate_truth(truth, est.t_ns)
     sel = ok & est.valid
     if not np.any(sel):
         return {"ARE_up_to_twin_deg": float("nan"), "twin_pct": float("nan")}
-    flip = make_T(so3_exp(np.array([0.0, 0.0, np.pi])), np.zeros(3))
     E, G = est.T[sel], Tt[sel]
     a = np.degrees(rotation_angle(np.swapaxes(E[:, :3, :3], 1, 2) @ G[:, :3, :3]))
-    b = np.degrees(rotation_angle(np.swapaxes((E @ flip)[:, :3, :3], 1, 2) @ G[:, :3, :3]))
+    b = np.degrees(rotation_angle(np.swapaxes((E @ FLIP)[:, :3, :3], 1, 2) @ G[:, :3, :3]))
     return {"ARE_up_to_twin_deg": float(np.mean(np.minimum(a, b))), "twin_pct": float(100 * np.mean(b < a))}
 
 
