@@ -43,3 +43,27 @@ def simulate_args(
     args = ["simulate", "--mode", mode, "--phantom", phantom, "--seconds", str(seconds), "--seed", str(seed)]
     args += ["--resolution", resolution, "--no-labels", "--out", str(out)]
     return args + (["--faults", faults] if faults else [])
+
+
+def recording_mismatch(rec: Path, **expected: object) -> str:
+    """How the simulated recording ``rec`` differs from the scan a bench asks for ("" if it matches), from
+    its ``scene`` metadata: each keyword (``mode``, ``seed``, ``seconds``, ``resolution``, ``phantom``,
+    ``faults``, ...) against the recorded value. Numbers compare as numbers (``6`` matches ``6.0``); a
+    recording without the metadata differs."""
+    from mlrecon.io.mcap_io import read_metadata
+
+    scene = read_metadata(rec).get("scene")
+    if scene is None:
+        return f"{rec} has no 'scene' metadata (not made by mlrecon simulate)"
+    diffs = []
+    for key, want in expected.items():
+        got = scene.get(key)
+        same = got is not None and str(got) == str(want)
+        if not same and got is not None and isinstance(want, (int, float)):
+            try:
+                same = abs(float(got) - float(want)) < 1e-9
+            except ValueError:
+                same = False
+        if not same:
+            diffs.append(f"{key}={got} (wanted {want})")
+    return f"{rec} was simulated with {', '.join(diffs)}" if diffs else ""

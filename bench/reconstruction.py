@@ -46,7 +46,10 @@ from typing import Any
 
 import numpy as np
 
+from mlrecon.cli.bench import BENCH_DIR, load_path
+
 REPO = Path(__file__).resolve().parents[1]
+_pipeline = load_path(BENCH_DIR / "_pipeline.py")
 # phantom -> (scan mode, seconds): see the module docstring for why.
 PLAN: dict[str, tuple[str, float]] = {"A": ("linear", 10.0), "B": ("linear", 8.0), "C": ("spiral", 12.0)}
 DICE_MIN, ASD_MAX_MM = 0.85, 1.0
@@ -207,9 +210,19 @@ def _trial(phantom: str, seed: int, opts: dict[str, Any], workdir: Path) -> dict
     mesh = opts.get("probe_mesh")
     t0 = time.perf_counter()
     sim = ["simulate", "--mode", mode, "--phantom", phantom, "--seconds", str(seconds), "--seed", str(seed)]
-    sim += ["--resolution", str(opts.get("resolution", "640x480")), "--out", str(rec)]
+    resolution = str(opts.get("resolution", "640x480"))
+    sim += ["--resolution", resolution, "--out", str(rec)]
     if mesh:
         sim += ["--probe-mesh", str(mesh)]
+    if rec.is_file():
+        why = _pipeline.recording_mismatch(
+            rec, mode=mode, phantom=phantom, seed=seed, seconds=seconds, resolution=resolution, faults=""
+        )
+        if why:  # a kept recording of another scan: simulate this one (and run the chain on it) again
+            print(f"reconstruction: {why}: simulating it again", file=sys.stderr, flush=True)
+            for stale in (rec, out, true_vol, out.with_name(out.name.split(".")[0] + ".volume.nrrd")):
+                stale.unlink(missing_ok=True)
+            (workdir / f"{phantom}_{seed}.est.nrrd").unlink(missing_ok=True)
     if not rec.is_file():
         _mlrecon(*sim)
     run = ["run", str(REPO / "pipeline.yaml"), "--input", str(rec), "--output", str(out)]

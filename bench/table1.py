@@ -106,9 +106,15 @@ def _variant(refiner: OnnxRefiner, name: str, tracked: PoseSeries) -> PoseSeries
 
 
 def _simulate(rec: Path, mode: str, seconds: float, seed: int, resolution: str) -> None:
-    """Simulate ``rec`` unless it exists (written under a temporary name, renamed when complete)."""
+    """Simulate ``rec`` unless it exists as that very scan (written under a temporary name, renamed when
+    complete); a kept recording of another scan (other length, resolution, ...) is simulated again."""
     if rec.is_file():
-        return
+        why = _pipeline.recording_mismatch(
+            rec, mode=mode, seed=seed, seconds=seconds, resolution=resolution, phantom="A", faults=""
+        )
+        if not why:
+            return
+        print(f"table1: {why}: simulating it again", file=sys.stderr, flush=True)
     part = rec.with_name(rec.stem + ".part.mcap")
     _cli(_pipeline.simulate_args(mode, seed, seconds, resolution, part))
     part.rename(rec)

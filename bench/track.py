@@ -80,6 +80,21 @@ def simulate(
     return out
 
 
+def _given(opts: dict[str, Any], name: str, **expected: object) -> Path | None:
+    """The recording ``NAME.mcap`` in the ``recordings`` folder of ``opts`` (None without the option or the
+    file), checked to be the scan the bench asks for (``expected``: mode, seed, seconds, ...): a recording
+    of another scan is a ValueError that says what differs, never silently scored as this one."""
+    if not opts.get("recordings"):
+        return None
+    rec = Path(str(opts["recordings"])) / f"{name}.mcap"
+    if not rec.is_file():
+        return None
+    why = _pipeline.recording_mismatch(rec, **expected)
+    if why:
+        raise ValueError(f"option recordings: {why}; pass the matching options (e.g. -o seconds=)")
+    return rec
+
+
 def chain_yaml(wire_prior: bool = False) -> str:
     """The chain's graph: ``CHAIN_YAML``, with ``wire_prior`` also feeding the tracker's raw poses to
     ``reinit.global``'s optional ``pose`` port (its trusted prior for the 180-degree twin), a wiring that
@@ -349,8 +364,16 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
     for mode in dict.fromkeys(m for m, _s in pairs):
         runs = []
         for seed in (s for m, s in pairs if m == mode):
-            given = Path(str(opts["recordings"])) / f"{mode}_{seed}.mcap" if opts.get("recordings") else None
-            if given is not None and given.is_file():
+            given = _given(
+                opts,
+                f"{mode}_{seed}",
+                mode=mode,
+                seed=seed,
+                seconds=seconds,
+                resolution=str(opts.get("resolution", "640x480")),
+                faults="",
+            )
+            if given is not None:
                 rec = given  # re-evaluate the chain on recordings simulated before
             else:
                 rec = simulate(
@@ -429,8 +452,16 @@ def _recovery(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
         if only is not None and seed not in only:
             continue
         name = f"fault_{fault}_{seed}"
-        given = Path(str(opts["recordings"])) / f"{name}.mcap" if opts.get("recordings") else None
-        if given is not None and given.is_file():
+        given = _given(
+            opts,
+            name,
+            mode="linear",
+            seed=seed,
+            seconds=seconds,
+            resolution=str(opts.get("resolution", "640x480")),
+            faults=fault,
+        )
+        if given is not None:
             rec = given  # re-run the chain on a recording simulated before
         else:
             rec = simulate(

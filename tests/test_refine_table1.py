@@ -57,3 +57,55 @@ def test_table1_bad_options_are_value_errors() -> None:
         table1.run({"chain": "again"})
     with pytest.raises(ValueError, match="modes=zigzag"):
         table1.run({"modes": "zigzag"})
+
+
+def _kept(path: Path, **scene: str) -> Path:
+    """A kept recording: the ``scene`` metadata of a simulated scan (and one message)."""
+    from mlrecon.io.mcap_io import Recorder
+    from mlrecon.runtime.messages import Scalar
+
+    with Recorder(path) as rec:
+        rec.add_metadata("scene", scene)
+        rec.write("/truth/us_lag", 0, Scalar(0.03, "s"))
+    return path
+
+
+def test_kept_recording_of_another_scan_is_simulated_again(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pipeline = load_path(BENCH_DIR / "_pipeline.py")
+    scene = {
+        "mode": "linear",
+        "seed": "0",
+        "seconds": "3.0",
+        "resolution": "320x240",
+        "phantom": "A",
+        "faults": "",
+    }
+    rec = _kept(tmp_path / "linear_0.mcap", **scene)
+    assert pipeline.recording_mismatch(rec, mode="linear", seed=0, seconds=3, resolution="320x240") == ""
+    why = pipeline.recording_mismatch(rec, mode="linear", seed=0, seconds=12.5, resolution="640x480")
+    assert "seconds=3.0 (wanted 12.5)" in why and "resolution=320x240 (wanted 640x480)" in why
+    calls: list[list[str]] = []
+
+    def fake_cli(args: list[str]) -> None:  # "simulates" by writing the scan asked for
+        calls.append(args)
+        out = Path(args[args.index("--out") + 1])
+        _kept(out, **{**scene, "seconds": args[args.index("--seconds") + 1], "resolution": "640x480"})
+
+    monkeypatch.setattr(table1, "_cli", fake_cli)
+    table1._simulate(rec, "linear", 3.0, 0, "320x240")  # the very scan: kept
+    assert calls == []
+    table1._simulate(rec, "linear", 12.5, 0, "640x480")  # another length: simulated again
+    assert len(calls) == 1 and pipeline.recording_mismatch(rec, seconds=12.5, resolution="640x480") == ""
+    assert pipeline.recording_mismatch(_kept(tmp_path / "x.mcap"), seed=0).endswith("seed=None (wanted 0)")
+
+
+def test_bench_track_refuses_given_recordings_of_another_scan(tmp_path: Path) -> None:
+    track = load_path(BENCH_DIR / "track.py")
+    _kept(tmp_path / "linear_5.mcap", mode="linear", seed="5", seconds="6.0", resolution="640x480", faults="")
+    opts = {"recordings": str(tmp_path)}
+    assert track._given(opts, "linear_5", mode="linear", seed=5, seconds=6.0) == tmp_path / "linear_5.mcap"
+    assert track._given(opts, "linear_6", mode="linear", seed=6, seconds=6.0) is None  # absent: simulated
+    with pytest.raises(ValueError, match=r"seconds=6.0 \(wanted 10.0\)"):
+        track._given(opts, "linear_5", mode="linear", seed=5, seconds=10.0)
