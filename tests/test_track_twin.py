@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 
 from mlrecon.geometry.transforms import make_T, so3_exp
 from mlrecon.render.mesh import make_box
@@ -59,3 +60,31 @@ def test_blank_colour_frames() -> None:
     noisy[::50, ::50] = 0  # a few dead pixels do not make a picture
     assert blank_color(noisy)
     assert blank_color(np.zeros((0, 0, 3), np.uint8))
+
+
+def test_depth_holes_that_fit_neither_rendering_do_not_vote() -> None:
+    """The pixels that tell a pose from its twin, put in a depth hole (no measurement) and painted skin
+    colour (the hand's fingers beside the probe in their own depth shadow), tell nothing: they are left
+    out instead of counting as "the true pose's part is not there". In a hole that shows the part's own
+    colour they still decide."""
+    from mlrecon.render.rasterizer import render
+    from mlrecon.track.twin import _differing, twin_pixels
+
+    sc = TestScene(width=640, height=480, hand=False)
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.3, 2.5])), np.random.default_rng(0))
+    T = f.T_C_P
+    own, twin, n = twin_costs(sc.probe, T, T @ FLIP, f.mask, f.depth, sc.K, f.color)
+    assert n >= 20 and twin - own > 0.1  # the ridge in plain view decides
+    ra, rb = render(sc.probe, T, sc.K, 640, 480), render(sc.probe, T @ FLIP, sc.K, 640, 480)
+    differ = ndimage.binary_dilation(_differing(ra, rb, 0.002, 45.0), iterations=2)  # and the 1-px tolerance
+    holes = f.depth.copy()
+    holes[differ] = 0.0
+    skin = f.color.copy()
+    skin[differ] = (205, 150, 120)
+    own_h, twin_h, n_h = twin_costs(sc.probe, T, T @ FLIP, f.mask, holes, sc.K, skin)
+    assert n_h == 0
+    assert twin_pixels(sc.probe, T, T @ FLIP, holes, sc.K, color=skin, mask=f.mask)[1] == n_h
+    assert twin_pixels(sc.probe, T, T @ FLIP, holes, sc.K)[1] > n_h  # without colour nothing is left out
+    # the same holes showing the probe's own colours: still the true pose
+    own_c, twin_c, n_c = twin_costs(sc.probe, T, T @ FLIP, f.mask, holes, sc.K, f.color)
+    assert n_c >= 0.5 * n and twin_c - own_c > 0.1

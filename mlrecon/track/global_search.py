@@ -473,7 +473,7 @@ def global_search(
         best.twin_margin = min((v for v, _n in votes), default=float("nan"))
         T_fin = best.T
         assert T_fin is not None
-        best.twin_pixels = twin_pixels(mesh, T_fin, T_fin @ FLIP, depth, K)
+        best.twin_pixels = twin_pixels(mesh, T_fin, T_fin @ FLIP, depth, K, color=color, mask=m)
     return best
 
 

@@ -77,6 +77,74 @@ def _differing(ra: RenderResult, rb: RenderResult, differ_m: float, differ_rgb: 
     return np.asarray(differ | (both & ((np.abs(ra.depth - rb.depth) > differ_m) | (dcol > differ_rgb))))
 
 
+def _colour_gap(
+    r: RenderResult, v: np.ndarray, u: np.ndarray, color: np.ndarray, gain: float, tolerance_px: int
+) -> np.ndarray:
+    """(N,) smallest colour difference (sum of absolute RGB differences) between rendering ``r`` at pixels
+    (v, u) (N,) (times the exposure ``gain``) and the observed colours within ``tolerance_px``."""
+    H, W = color.shape[:2]
+    ren_c = gain * r.color[v, u].astype(np.float64)
+    best = np.full(len(v), np.inf)
+    k = int(tolerance_px)
+    for dv in range(-k, k + 1):
+        for du in range(-k, k + 1):
+            vv, uu = np.clip(v + dv, 0, H - 1), np.clip(u + du, 0, W - 1)
+            best = np.minimum(best, np.abs(color[vv, uu].astype(np.float64) - ren_c).sum(axis=-1))
+    return best
+
+
+def _exposure_gain(
+    ra: RenderResult, rb: RenderResult, differ: np.ndarray, mask: np.ndarray | None, color: np.ndarray | None
+) -> float:
+    """Observed over rendered brightness on the pixels where both renderings agree and the mask (if given)
+    sees the probe: one gain for the exposure (1 without colour or such pixels)."""
+    if color is None:
+        return 1.0
+    seen = ra.mask & rb.mask & ~differ
+    if mask is not None:
+        seen &= mask
+    if not np.any(seen):
+        return 1.0
+    ren = 0.5 * (ra.color[seen].astype(np.float64) + rb.color[seen])
+    return float(color[seen].mean()) / max(float(ren.mean()), 1.0)
+
+
+def _visible_differing(
+    ra: RenderResult,
+    rb: RenderResult,
+    depth: np.ndarray,
+    color: np.ndarray | None,
+    mask: np.ndarray | None,
+    occlusion_m: float,
+    differ_m: float,
+    differ_rgb: float,
+    tolerance_px: int,
+) -> tuple[np.ndarray, int, float]:
+    """The pixels that can tell two renderings apart: (H, W) bool, the number of differing pixels before
+    any is left out, and the exposure gain.
+
+    Left out: pixels behind a nearer measurement (by more than ``occlusion_m``: the hand), and, where
+    ``color`` is given, pixels without measured depth whose colour matches neither rendering that draws
+    them within ``differ_rgb`` (the difference that makes two rendered colours differ; within
+    ``tolerance_px``): with no depth nothing says whether such a pixel is the background or an occluder,
+    such as the hand's fingers beside the probe in their own depth shadow, and counting them as "the
+    probe's part is not there" decided the 180-degree twin wrongly (a development occlusion scan: 44 such
+    pixels of 44)."""
+    differ = _differing(ra, rb, differ_m, differ_rgb)
+    n_all = int(differ.sum())
+    for r in (ra, rb):
+        differ &= ~(r.mask & (depth > 0) & (depth < r.depth - occlusion_m))
+    gain = _exposure_gain(ra, rb, differ, mask, color)
+    if color is not None:
+        v, u = np.nonzero(differ & (depth <= 0))
+        if len(v):
+            fits = np.zeros(len(v), bool)
+            for r in (ra, rb):
+                fits |= r.mask[v, u] & (_colour_gap(r, v, u, color, gain, tolerance_px) <= differ_rgb)
+            differ[v[~fits], u[~fits]] = False
+    return differ, n_all, gain
+
+
 def twin_pixels(
     mesh: Mesh,
     T_a: np.ndarray,
@@ -84,21 +152,26 @@ def twin_pixels(
     depth: np.ndarray,
     K: np.ndarray,
     *,
+    color: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
     occlusion_m: float = 0.004,
     differ_m: float = 0.002,
     differ_rgb: float = 45.0,
+    tolerance_px: int = 1,
 ) -> tuple[int, int]:
     """How many pixels tell ``T_a`` from ``T_b`` (4, 4): (all where the renderings differ, those of them not
-    hidden behind a nearer measurement in ``depth`` (H, W) metres). Few of either: from this viewpoint the
-    mesh looks the same in both poses (a symmetric mesh); many in all but few visible: the parts that tell
-    them apart are hidden (by the hand), and the twin cannot be decided in this frame."""
+    hidden behind a nearer measurement in ``depth`` (H, W) metres and, with ``color`` (H, W, 3) uint8, not
+    on a depth hole whose colour fits neither rendering within ``differ_rgb``; ``mask`` (H, W) bool,
+    optional, only sets the exposure gain, as in :func:`twin_costs`). Few of either: from this viewpoint
+    the mesh looks the same in both poses (a symmetric mesh); many in all but few visible: the parts that
+    tell them apart are hidden (by the hand), and the twin cannot be decided in this frame."""
     H, W = depth.shape
     depth = np.asarray(depth, np.float64)
     ra, rb = render(mesh, T_a, K, W, H), render(mesh, T_b, K, W, H)
-    differ = _differing(ra, rb, differ_m, differ_rgb)
-    n_all = int(differ.sum())
-    for r in (ra, rb):
-        differ &= ~(r.mask & (depth > 0) & (depth < r.depth - occlusion_m))
+    m = None if mask is None else np.asarray(mask) != 0
+    differ, n_all, _gain = _visible_differing(
+        ra, rb, depth, color, m, occlusion_m, differ_m, differ_rgb, tolerance_px
+    )
     return n_all, int(differ.sum())
 
 
@@ -137,7 +210,9 @@ def twin_costs(
         (H, W, 3) uint8 observed colours.
     occlusion_m : float
         A pixel whose measurement is nearer than either rendering by more than this (the hand) is unknown
-        and left out.
+        and left out; so is, where ``color`` is given, a pixel without measured depth whose colour fits
+        neither rendering that draws it within ``differ_rgb`` (an occluder in its depth shadow, or the
+        background: nothing tells which).
     differ_m, differ_rgb : float
         Where both renderings cover a pixel, it counts as differing when their depths differ by more than
         ``differ_m`` metres or their colours by more than ``differ_rgb`` (sum of absolute RGB differences).
@@ -163,18 +238,18 @@ def twin_costs(
     m = np.asarray(mask) != 0
     depth = np.asarray(depth, np.float64)
     ra, rb = render(mesh, T_a, K, W, H), render(mesh, T_b, K, W, H)
-    differ = _differing(ra, rb, differ_m, differ_rgb)
-    for r in (ra, rb):
-        differ &= ~(r.mask & (depth > 0) & (depth < r.depth - occlusion_m))
+    if use_mask:
+        differ = _differing(ra, rb, differ_m, differ_rgb)
+        for r in (ra, rb):
+            differ &= ~(r.mask & (depth > 0) & (depth < r.depth - occlusion_m))
+        gain = _exposure_gain(ra, rb, differ, m, color)
+    else:
+        differ, _n_all, gain = _visible_differing(
+            ra, rb, depth, color, m, occlusion_m, differ_m, differ_rgb, tolerance_px
+        )
     n = int(differ.sum())
     if n == 0:
         return 0.0, 0.0, 0
-    gain = 1.0
-    if color is not None:
-        seen = ra.mask & rb.mask & m & ~differ  # exposure from the pixels both renderings agree on
-        if np.any(seen):
-            ren = 0.5 * (ra.color[seen].astype(np.float64) + rb.color[seen])
-            gain = float(color[seen].mean()) / max(float(ren.mean()), 1.0)
     if use_mask:
         ca = _mask_costs(ra, m, depth, color, gain, trunc_m, trunc_rgb)[differ].mean()
         cb = _mask_costs(rb, m, depth, color, gain, trunc_m, trunc_rgb)[differ].mean()
