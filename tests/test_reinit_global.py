@@ -556,3 +556,28 @@ def test_a_polish_that_lowers_the_rendered_score_is_dropped(
         monkeypatch.setattr(reinit, "polish", lambda *a, X=polished, **k: (X, True))
         pose = _pose(st.process("divergence", int(1e9), div))
         assert np.allclose(pose.T, emitted) and st.last_polished == (emitted is polished)
+
+
+def test_unanimous_votes_decide_the_twin_on_a_dozen_visible_pixels(
+    cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # at re-entry (a development out-of-view scan) the first right search saw 15 differing pixels, and
+    # all five votes picked the same twin by 0.5-0.6: decided by the default twin_min_pixels (12; was
+    # 20); under 12 it stays undecided, and so does a split vote on many pixels
+    import mlrecon.stages.reinit as reinit
+    from mlrecon.track.global_search import SearchResult
+
+    st, T_true = _stage_with_frame(cache)
+    div = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True, True, "tracker has no pose")
+
+    def search(visible_px: int, votes: list[tuple[float, int]]) -> Pose:
+        res = SearchResult(T_true, 0.7, 0.9, 0.9, 1, 0.5, min(v for v, _n in votes), (67, visible_px))
+        res.twin_votes = votes
+        monkeypatch.setattr(reinit, "global_search", lambda *a, **k: res)
+        return _pose(st.process("divergence", int(2e9), div))
+
+    assert search(15, [(0.64, 15), (0.52, 25), (0.62, 19), (0.55, 18), (0.56, 19)]).valid
+    assert st.last_reason == "accepted"
+    assert not search(9, [(0.64, 9), (0.52, 25), (0.62, 19)]).valid
+    assert st.last_reason == "twin undecided"
+    assert not search(40, [(0.6, 40), (-0.3, 35)]).valid

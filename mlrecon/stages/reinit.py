@@ -148,7 +148,11 @@ class GlobalReinit(Stage):
             max=1.0,
         ),
         "twin_min_pixels": Param(
-            int, 20, "fewest visible pixels telling the pose from its 180-degree twin", min=0
+            int,
+            12,
+            "fewest visible pixels telling the pose from its 180-degree twin (under this many in all: a view "
+            "where the twins render the same)",
+            min=0,
         ),
         "axis_shifts": Param(
             list,
