@@ -171,3 +171,26 @@ def test_the_hand_learns_only_where_the_probe_alone_fixes_the_turn(probe_vm) -> 
     assert min(sigmas) > max(cfg.attached_learn_sigma_rot, 2.0 * r_clear)
     # no learning frame: the weights only decay on learning frames, so nothing has changed but the carving
     assert np.all(tr.attached.weight <= before + 1e-9)
+
+
+def test_a_reset_forgets_what_the_previous_track_learnt(probe_vm) -> None:  # type: ignore[no-untyped-def]
+    """A reset starts a new track: the surface learnt along the old one (which a divergence says was wrong)
+    is dropped, and only the reset frame's hand is attached."""
+    rng = np.random.default_rng(5)
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.15, 0.0])), rng)
+    cfg = ICGConfig(motion_filter=True, min_support_fraction=0.08, occlusion_m=0.01, attached=True)
+    tr = ICGTracker(probe_vm, sc.K, cfg)
+    wrong = make_T(so3_exp(np.array([0.0, 0.0, np.radians(40.0)])), np.array([0.02, 0.0, 0.0]))
+    tr.reset(f.T_C_P @ wrong, f.color, f.depth)  # a wrong track learns the scene in the wrong place
+    assert tr.attached is not None
+    p_wrong = tr.attached.points()[0]
+    hand_c = 0.5 * (sc.hand.vertices.min(axis=0) + sc.hand.vertices.max(axis=0))
+    hand_s = sc.hand.vertices.max(axis=0) - sc.hand.vertices.min(axis=0)
+    assert np.percentile(_box_distance(p_wrong, hand_c, hand_s), 95) > 0.005
+    tr.reset(f.T_C_P, f.color, f.depth)
+    p = tr.attached.points()[0]
+    assert len(p) > 50
+    assert np.percentile(_box_distance(p, hand_c, hand_s), 95) < 0.003
+    tr.reset(f.T_C_P, f.color)  # without depth: nothing learnt at all
+    assert len(tr.attached.points()[0]) == 0

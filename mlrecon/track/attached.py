@@ -80,6 +80,12 @@ class AttachedSurface:
         self.sum_p = np.zeros((n, 3))
         self.sum_n = np.zeros((n, 3))
 
+    def clear(self) -> None:
+        """Forget everything learnt (a new track starts)."""
+        self.weight[:] = 0.0
+        self.sum_p[:] = 0.0
+        self.sum_n[:] = 0.0
+
     def _voxel(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ijk = np.floor((p - self.lo) / self.cfg.voxel_m).astype(np.int64)
         ok = np.all((ijk >= 0) & (ijk < self.shape), axis=1)

@@ -64,7 +64,11 @@ class ICGConfig:
     probe points have support and the rotation std that the probe's own evidence gives in that frame is
     under ``attached_learn_sigma_rot`` (rad); ``attached_stride`` is the pixel step of that learning;
     :meth:`ICGTracker.reset` with a depth frame seeds it from that frame at every pixel with
-    ``attached_seed_votes`` votes (0: no seeding). ``drop_occluded_lines``: the region term drops the
+    ``attached_seed_votes`` votes (0: no seeding), after forgetting what the previous track learnt;
+    ``attached_half_life_s`` is how fast the surface forgets while it learns (a long memory averages the
+    small pose errors of many frames out instead of following them: with 0.5 s the hand model followed
+    the pose and the turn about the probe axis drifted by 3-7 degrees over 20 s scans with most of the
+    probe under the hand). ``drop_occluded_lines``: the region term drops the
     correspondence lines that cross a surface nearer than the probe (a finger over its edge) within
     ``occluder_reach_px`` pixels of the contour point (the probe's depth there: its sparse surface points,
     each filling a square of ``splat_radius_px``).
@@ -100,6 +104,7 @@ class ICGConfig:
     attached_settle_s: float = 0.0
     attached_stride: int = 3
     attached_seed_votes: float = 8.0
+    attached_half_life_s: float = 6.0
     drop_occluded_lines: bool = True
     occluder_reach_px: float = 2.0
     splat_radius_px: int = 5
@@ -398,7 +403,8 @@ class ICGTracker:
         if self.cfg.attached:
             sp = view_model.surface_points.reshape(-1, 3)
             self.attached = AttachedSurface(
-                sp[:: max(len(sp) // 20000, 1)], AttachedConfig(stride=self.cfg.attached_stride)
+                sp[:: max(len(sp) // 20000, 1)],
+                AttachedConfig(stride=self.cfg.attached_stride, half_life_s=self.cfg.attached_half_life_s),
             )
 
     def _initial_covariance(self) -> np.ndarray:
@@ -430,6 +436,8 @@ class ICGTracker:
         if color is not None:
             self.hist = ColorHistograms(self.cfg.hist_bits)
             self._update_histograms(color, rate=1.0)
+        if self.attached is not None:
+            self.attached.clear()  # what was learnt along the previous track may have been learnt wrong
         if depth is not None and self.attached is not None and self.cfg.attached_seed_votes > 0:
             self.attached.update(self.T, np.asarray(depth), self.K, 0.0, self.cfg.attached_seed_votes, 1)
 
