@@ -249,6 +249,12 @@ class ICGTrackStage(TrackerStage):
         "attached_settle_s": Param(
             float, 0.0, "learn the attached surface only this long after a (re-)initialisation, s", min=0.0
         ),
+        "attached_half_life_s": Param(
+            float,
+            6.0,
+            "the attached surface's memory: a voxel's weight halves over this many seconds of learning, s",
+            min=1e-3,
+        ),
         "max_rotation_sigma_deg": Param(
             float,
             0.0,
@@ -287,6 +293,7 @@ class ICGTrackStage(TrackerStage):
             attached=bool(self.pv["attached_surface"]),
             attached_sigma_m=float(self.pv["attached_sigma_m"]),
             attached_settle_s=float(self.pv["attached_settle_s"]),
+            attached_half_life_s=float(self.pv["attached_half_life_s"]),
         )
         self.tracker: ICGTracker | None = None
         self.last_tracked_t: int | None = None
