@@ -563,7 +563,8 @@ def test_unanimous_votes_decide_the_twin_on_a_dozen_visible_pixels(
 ) -> None:
     # at re-entry (a development out-of-view scan) the first right search saw 15 differing pixels, and
     # all five votes picked the same twin by 0.5-0.6: decided by the default twin_min_pixels (12; was
-    # 20); under 12 it stays undecided, and so does a split vote on many pixels
+    # 20); under 12 it stays undecided, and so does a split vote on many pixels, and a lone vote under
+    # twin_single_min_pixels (20)
     import mlrecon.stages.reinit as reinit
     from mlrecon.track.global_search import SearchResult
 
@@ -581,3 +582,8 @@ def test_unanimous_votes_decide_the_twin_on_a_dozen_visible_pixels(
     assert not search(9, [(0.64, 9), (0.52, 25), (0.62, 19)]).valid
     assert st.last_reason == "twin undecided"
     assert not search(40, [(0.6, 40), (-0.3, 35)]).valid
+    # one vote that counts (the others see under 10 pixels and abstain) is the single test: it needs 20
+    # (a development back-and-forth scan: 12 pixels, margin 0.27, the wrong twin)
+    assert not search(12, [(0.27, 12), (0.0, 0), (-0.08, 4), (0.0, 0)]).valid
+    assert st.last_reason == "twin undecided"
+    assert search(24, [(0.27, 24), (0.0, 0), (-0.08, 4)]).valid

@@ -19,12 +19,20 @@ from mlrecon.track.twin import FLIP, looks_half_turn_symmetric, twin_costs
 from mlrecon.track.view_model import cached_view_model
 
 
-def twin_decided(res: SearchResult, min_margin: float, min_pixels: int, voter_min_pixels: int = 10) -> bool:
+def twin_decided(
+    res: SearchResult,
+    min_margin: float,
+    min_pixels: int,
+    voter_min_pixels: int = 10,
+    single_min_pixels: int = 20,
+) -> bool:
     """Whether the frame decides the search's 180-degree twin: at least ``min_pixels`` pixels that tell the
     pose from its twin are visible, and every vote of the twin test (``res.twin_votes``, the test at the
     search's best poses near it; ``res.twin_margin`` alone without votes) that sees at least
     ``voter_min_pixels`` differing pixels of its own (the others abstain) picks the same twin by at least
-    ``min_margin``. Otherwise the twin is *undecided*: the parts
+    ``min_margin``; where only one vote counts, the single test needs ``single_min_pixels`` visible
+    differing pixels (its floor before the votes: two or more agreeing votes guard a decision on fewer).
+    Otherwise the twin is *undecided*: the parts
     that tell the twins apart are hidden (by the hand), the costs are too close, a pose error of a degree
     or two flips the test, or the mesh looks the same as its twin from here (under ``min_pixels``
     differing pixels: a coin flip, not a decision)."""
@@ -32,6 +40,8 @@ def twin_decided(res: SearchResult, min_margin: float, min_pixels: int, voter_mi
     if n_all < min_pixels or n_visible < min_pixels:
         return False
     votes = [(v, n) for v, n in (res.twin_votes or [(res.twin_margin, n_visible)]) if n >= voter_min_pixels]
+    if len(votes) == 1 and min(n_visible, votes[0][1]) < single_min_pixels:
+        return False
     return bool(votes) and all(bool(v >= min_margin) for v, _n in votes)
 
 
@@ -195,6 +205,12 @@ class GlobalReinit(Stage):
         ),
         "twin_voter_min_pixels": Param(
             int, 10, "a twin vote with fewer differing pixels of its own abstains", min=0
+        ),
+        "twin_single_min_pixels": Param(
+            int,
+            20,
+            "where only one twin vote counts, it needs this many visible differing pixels",
+            min=0,
         ),
         "emit_undecided": Param(
             str,
@@ -388,7 +404,8 @@ class GlobalReinit(Stage):
         prior_decided = prior is not None and prior[1]
         min_margin, min_px = float(self.pv["twin_min_margin"]), int(self.pv["twin_min_pixels"])
         voter_px = int(self.pv["twin_voter_min_pixels"])
-        if not self.symmetric and twin_decided(res, min_margin, min_px, voter_px):
+        single_px = int(self.pv["twin_single_min_pixels"])
+        if not self.symmetric and twin_decided(res, min_margin, min_px, voter_px, single_px):
             if keep is False and prior_decided:
                 return self._refuse("twin against the prior")
             return self._emit(T, True)
