@@ -251,7 +251,7 @@ class ICGTrackStage(TrackerStage):
         ),
         "attached_half_life_s": Param(
             float,
-            6.0,
+            2.0,
             "the attached surface's memory: a voxel's weight halves over this many seconds of learning, s",
             min=1e-3,
         ),

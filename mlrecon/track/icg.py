@@ -65,10 +65,11 @@ class ICGConfig:
     under ``attached_learn_sigma_rot`` (rad); ``attached_stride`` is the pixel step of that learning;
     :meth:`ICGTracker.reset` with a depth frame seeds it from that frame at every pixel with
     ``attached_seed_votes`` votes (0: no seeding), after forgetting what the previous track learnt;
-    ``attached_half_life_s`` is how fast the surface forgets while it learns (a long memory averages the
+    ``attached_half_life_s`` is how fast the surface forgets while it learns (a longer memory averages the
     small pose errors of many frames out instead of following them: with 0.5 s the hand model followed
     the pose and the turn about the probe axis drifted by 3-7 degrees over 20 s scans with most of the
-    probe under the hand). ``drop_occluded_lines``: the region term drops the
+    probe under the hand; a much longer one keeps a re-initialised pose's error as long).
+    ``drop_occluded_lines``: the region term drops the
     correspondence lines that cross a surface nearer than the probe (a finger over its edge) within
     ``occluder_reach_px`` pixels of the contour point (the probe's depth there: its sparse surface points,
     each filling a square of ``splat_radius_px``).
@@ -104,7 +105,7 @@ class ICGConfig:
     attached_settle_s: float = 0.0
     attached_stride: int = 3
     attached_seed_votes: float = 8.0
-    attached_half_life_s: float = 6.0
+    attached_half_life_s: float = 2.0
     drop_occluded_lines: bool = True
     occluder_reach_px: float = 2.0
     splat_radius_px: int = 5
