@@ -229,9 +229,9 @@ class GlobalReinit(Stage):
         ),
         "polish_frames": Param(
             int,
-            0,
+            3,
             "tracking calls with depth and region on the frame polish an accepted pose (0: off; 3 halves "
-            "the median re-init error but did not improve the tracked accuracy, docs/reinit.md)",
+            "the median re-init error, which the attached surface's memory would otherwise keep)",
             min=0,
         ),
         "polish_min_visible": Param(
