@@ -207,6 +207,8 @@ def _trial(phantom: str, seed: int, opts: dict[str, Any], workdir: Path) -> dict
     rec = workdir / f"{phantom}_{seed}.mcap"
     out = workdir / f"{phantom}_{seed}.out.mcap"
     true_vol = workdir / f"{phantom}_{seed}.true.nrrd"
+    pipe_vol = out.with_name(out.name.split(".")[0] + ".volume.nrrd")  # where sink.volume writes it
+    est_vol = workdir / f"{phantom}_{seed}.est.nrrd"
     mesh = opts.get("probe_mesh")
     t0 = time.perf_counter()
     sim = ["simulate", "--mode", mode, "--phantom", phantom, "--seconds", str(seconds), "--seed", str(seed)]
@@ -220,16 +222,13 @@ def _trial(phantom: str, seed: int, opts: dict[str, Any], workdir: Path) -> dict
         )
         if why:  # a kept recording of another scan: simulate this one (and run the chain on it) again
             print(f"reconstruction: {why}: simulating it again", file=sys.stderr, flush=True)
-            for stale in (rec, out, true_vol, out.with_name(out.name.split(".")[0] + ".volume.nrrd")):
+            for stale in (rec, out, true_vol, pipe_vol, est_vol):
                 stale.unlink(missing_ok=True)
-            (workdir / f"{phantom}_{seed}.est.nrrd").unlink(missing_ok=True)
     if not rec.is_file():
         _mlrecon(*sim)
     run = ["run", str(REPO / "pipeline.yaml"), "--input", str(rec), "--output", str(out)]
     if mesh:
         run += ["--set", f"probe.mesh={mesh}"]
-    pipe_vol = out.with_name(out.name.split(".")[0] + ".volume.nrrd")  # where sink.volume writes it
-    est_vol = workdir / f"{phantom}_{seed}.est.nrrd"
     if not (out.is_file() and pipe_vol.is_file()):
         est_vol.unlink(missing_ok=True)
         try:
