@@ -119,6 +119,7 @@ def _visible_differing(
     differ_m: float,
     differ_rgb: float,
     tolerance_px: int,
+    drop_holes: bool = True,
 ) -> tuple[np.ndarray, int, float]:
     """The pixels that can tell two renderings apart: (H, W) bool, the number of differing pixels before
     any is left out, and the exposure gain.
@@ -129,13 +130,13 @@ def _visible_differing(
     ``tolerance_px``): with no depth nothing says whether such a pixel is the background or an occluder,
     such as the hand's fingers beside the probe in their own depth shadow, and counting them as "the
     probe's part is not there" decided the 180-degree twin wrongly (a development occlusion scan: 44 such
-    pixels of 44)."""
+    pixels of 44). ``drop_holes`` False keeps the depth holes (only the hand's pixels are left out)."""
     differ = _differing(ra, rb, differ_m, differ_rgb)
     n_all = int(differ.sum())
     for r in (ra, rb):
         differ &= ~(r.mask & (depth > 0) & (depth < r.depth - occlusion_m))
     gain = _exposure_gain(ra, rb, differ, mask, color)
-    if color is not None:
+    if color is not None and drop_holes:
         v, u = np.nonzero(differ & (depth <= 0))
         if len(v):
             fits = np.zeros(len(v), bool)
@@ -238,15 +239,9 @@ def twin_costs(
     m = np.asarray(mask) != 0
     depth = np.asarray(depth, np.float64)
     ra, rb = render(mesh, T_a, K, W, H), render(mesh, T_b, K, W, H)
-    if use_mask:
-        differ = _differing(ra, rb, differ_m, differ_rgb)
-        for r in (ra, rb):
-            differ &= ~(r.mask & (depth > 0) & (depth < r.depth - occlusion_m))
-        gain = _exposure_gain(ra, rb, differ, m, color)
-    else:
-        differ, _n_all, gain = _visible_differing(
-            ra, rb, depth, color, m, occlusion_m, differ_m, differ_rgb, tolerance_px
-        )
+    differ, _n_all, gain = _visible_differing(
+        ra, rb, depth, color, m, occlusion_m, differ_m, differ_rgb, tolerance_px, drop_holes=not use_mask
+    )
     n = int(differ.sum())
     if n == 0:
         return 0.0, 0.0, 0
