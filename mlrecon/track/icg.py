@@ -439,8 +439,8 @@ class ICGTracker:
             self._update_histograms(color, rate=1.0)
         if self.attached is not None:
             self.attached.clear()  # what was learnt along the previous track may have been learnt wrong
-        if depth is not None and self.attached is not None and self.cfg.attached_seed_votes > 0:
-            self.attached.update(self.T, np.asarray(depth), self.K, 0.0, self.cfg.attached_seed_votes, 1)
+            if depth is not None and self.cfg.attached_seed_votes > 0:
+                self.attached.update(self.T, np.asarray(depth), self.K, 0.0, self.cfg.attached_seed_votes, 1)
 
     def lose(self) -> None:
         """Stop tracking (wait for a re-initialisation)."""
