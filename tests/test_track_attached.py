@@ -194,3 +194,51 @@ def test_a_reset_forgets_what_the_previous_track_learnt(probe_vm) -> None:  # ty
     assert np.percentile(_box_distance(p, hand_c, hand_s), 95) < 0.003
     tr.reset(f.T_C_P, f.color)  # without depth: nothing learnt at all
     assert len(tr.attached.points()[0]) == 0
+
+
+def _noisy_plane(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A plane 0.6 m away turned 40 deg about y, as the sensor gives it (1.3 mm noise, 1 mm steps):
+    intrinsics (3, 3), depth (240, 320) metres and the plane's unit normal (3,), facing the camera."""
+    from mlrecon.sim.camera import astra2_intrinsics
+
+    K = astra2_intrinsics(320, 240)
+    normal = np.array([np.sin(np.radians(40.0)), 0.0, -np.cos(np.radians(40.0))])
+    v, u = np.mgrid[0:240, 0:320].astype(float)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+    z = (normal @ np.array([0.0, 0.0, 0.6])) / (rays @ normal)
+    depth = np.round((z + rng.normal(0.0, 0.0013, z.shape)) / 0.001) * 0.001
+    return K, depth.astype(np.float32), normal
+
+
+def test_measured_normals_of_a_noisy_plane_are_within_a_few_degrees() -> None:
+    """The normals the hand is learnt with come from smoothed depth: on the sensor's noise, differences of
+    the raw depth one pixel apart are about 20 deg off the plane's normal (median)."""
+    K, depth, normal = _noisy_plane(np.random.default_rng(0))
+    pts = np.random.default_rng(1).uniform(-0.02, 0.02, (500, 3))
+    T = make_T(np.eye(3), np.array([0.0, 0.0, 0.6]))
+    errors = {}
+    for box, step in ((1, 1), (3, 2)):
+        surf = AttachedSurface(pts, AttachedConfig(normal_box_px=box, normal_step_px=step))
+        p, n = surf._measured_points(T, depth, K, 1)
+        assert len(p) > 1000
+        errors[box] = np.degrees(np.arccos(np.clip(n @ normal, -1.0, 1.0)))
+    assert np.median(errors[3]) < 6.0 and np.percentile(errors[3], 90) < 10.0
+    assert np.median(errors[1]) > 2.5 * np.median(errors[3])  # what the raw differences gave
+
+
+def test_a_voxel_keeps_the_mean_of_its_pixels() -> None:
+    """A frame's vote for a voxel is the mean of all its pixels, not one of them: on a plane whose pixels
+    are alternately 1 mm in front of it and 1 mm behind it, the learnt points lie on the plane."""
+    from mlrecon.sim.camera import astra2_intrinsics
+
+    K = astra2_intrinsics(640, 480)
+    v, u = np.mgrid[0:480, 0:640]
+    depth = (0.6 + np.where((u + v) % 2 == 0, 0.001, -0.001)).astype(np.float32)
+    # model points 1 cm behind the plane: the plane is within the learnt band around the model
+    model = np.array([[0.0, 0.0, 0.61]]) + np.random.default_rng(3).uniform(-0.003, 0.003, (200, 3))
+    surf = AttachedSurface(model, AttachedConfig(face_clearance_m=-1.0, margin_m=0.03, normal_box_px=3))
+    surf.update(np.eye(4), depth, K, 0.0, votes=16.0, stride=1)
+    p, n, _w = surf.points()
+    assert len(p) > 20
+    assert np.median(np.abs(p[:, 2] - 0.6)) < 0.0003  # each pixel is 1 mm off
+    assert np.min(-n[:, 2]) > np.cos(np.radians(5.0))

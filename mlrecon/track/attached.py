@@ -35,7 +35,10 @@ class AttachedConfig:
     learning (no decay while the tracker does not learn, so the hand is remembered through an occlusion)
     and a voxel is attached once its weight reaches ``min_weight`` (about that many frames in a row); a
     voxel seen through by more than ``free_space_m`` loses ``free_space_factor`` of its weight; ``stride``
-    is the pixel step of the depth sampled; at most ``max_points`` are handed to the tracker.
+    is the pixel step of the depth sampled; at most ``max_points`` are handed to the tracker. The measured
+    normals come from the depth smoothed over ``normal_box_px`` pixels (a box mean, only where the box has
+    no hole and no step of more than ``edge_fraction`` of the depth), differenced ``normal_step_px``
+    pixels either side; a voxel's point and normal are the mean of all its pixels in a frame.
     """
 
     voxel_m: float = 0.003
@@ -48,6 +51,9 @@ class AttachedConfig:
     free_space_factor: float = 0.5
     stride: int = 3
     max_points: int = 300
+    normal_box_px: int = 3
+    normal_step_px: int = 2
+    edge_fraction: float = 0.02
 
 
 class AttachedSurface:
@@ -141,37 +147,51 @@ class AttachedSurface:
         flat, ok = self._voxel(pm)
         if len(flat) == 0:
             return
-        # one vote per voxel and frame, whatever the number of pixels in it
-        v, first = np.unique(flat, return_index=True)
+        # one vote per voxel and frame, whatever the number of pixels in it, shared by its pixels: the mean
+        # of a voxel's pixels, not one of them (one pixel's depth noise is about 1.3 mm, half the voxel)
+        v, inv, count = np.unique(flat, return_inverse=True, return_counts=True)
+        share = votes / count[inv]
         self.weight[v] += votes
-        self.sum_p[v] += votes * pm[ok][first]
-        self.sum_n[v] += votes * nm[ok][first]
+        np.add.at(self.sum_p, flat, share[:, None] * pm[ok])
+        np.add.at(self.sum_n, flat, share[:, None] * nm[ok])
 
     def _measured_points(
         self, T_C_M: np.ndarray, depth: np.ndarray, K: np.ndarray, stride: int
     ) -> tuple[np.ndarray, np.ndarray]:
         """Camera-frame points (N, 3) and unit normals (N, 3, facing the camera) of the depth pixels in the
-        image box of the model's bounds, every ``stride`` pixels."""
+        image box of the model's bounds, every ``stride`` pixels.
+
+        The normal of a pixel is the cross product of the central differences, ``normal_step_px`` either
+        side, of the depth box-smoothed over ``normal_box_px`` pixels. Differences of the raw depth one
+        pixel either side (about 1 mm apart at 0.6 m, with 1.3 mm of noise and 1 mm quantisation) gave
+        normals tens of degrees off, which the tracker's point-to-plane term then took as the hand's shape:
+        with the head of the probe hidden the turn about its axis rests on these normals."""
+        c = self.cfg
         H, W = depth.shape
         corners = np.array(np.meshgrid(*zip(self.lo, self.hi, strict=True))).reshape(3, -1).T
         cc = corners @ T_C_M[:3, :3].T + T_C_M[:3, 3]
+        empty = np.zeros((0, 3)), np.zeros((0, 3))
         if np.any(cc[:, 2] <= 1e-3):
-            return np.zeros((0, 3)), np.zeros((0, 3))
+            return empty
         u, v = project(K, cc).T
         s = max(int(stride), 1)
-        u0, u1 = max(int(u.min()), 1), min(int(np.ceil(u.max())), W - 2)
-        v0, v1 = max(int(v.min()), 1), min(int(np.ceil(v.max())), H - 2)
+        box, step = max(int(c.normal_box_px), 1), max(int(c.normal_step_px), 1)
+        m = step + box  # margin of the window around the box, pixels
+        u0, u1 = max(int(u.min()), m), min(int(np.ceil(u.max())), W - 1 - m)
+        v0, v1 = max(int(v.min()), m), min(int(np.ceil(v.max())), H - 1 - m)
         if u1 <= u0 or v1 <= v0:
-            return np.zeros((0, 3)), np.zeros((0, 3))
+            return empty
+        win = np.asarray(depth[v0 - m : v1 + m, u0 - m : u1 + m], np.float64)
+        smooth = _box_smoothed(win, box, c.edge_fraction)
         vv, uu = np.mgrid[v0:v1:s, u0:u1:s]
-        z = depth[vv, uu]
-        zr, zl = depth[vv, uu + 1], depth[vv, uu - 1]
-        zd, zu = depth[vv + 1, uu], depth[vv - 1, uu]
-        ok = (z > 0) & (zr > 0) & (zl > 0) & (zd > 0) & (zu > 0)
+        a, b = vv - (v0 - m), uu - (u0 - m)
+        z, zc = win[a, b], smooth[a, b]
+        zr, zl, zd, zu = smooth[a, b + step], smooth[a, b - step], smooth[a + step, b], smooth[a - step, b]
+        ok = (z > 0) & (zc > 0) & (zr > 0) & (zl > 0) & (zd > 0) & (zu > 0)
         # a depth edge is not a surface
-        ok &= (np.abs(zr - zl) < 0.02 * z) & (np.abs(zd - zu) < 0.02 * z)
+        ok &= (np.abs(zr - zl) < c.edge_fraction * zc) & (np.abs(zd - zu) < c.edge_fraction * zc)
         if not np.any(ok):
-            return np.zeros((0, 3)), np.zeros((0, 3))
+            return empty
         uu, vv = uu[ok].astype(float), vv[ok].astype(float)
         z, zr, zl, zd, zu = z[ok], zr[ok], zl[ok], zd[ok], zu[ok]
 
@@ -179,8 +199,8 @@ class AttachedSurface:
             return np.column_stack([(u_ - K[0, 2]) / K[0, 0] * z_, (v_ - K[1, 2]) / K[1, 1] * z_, z_])
 
         p = back(uu, vv, z)
-        du = back(uu + 1, vv, zr) - back(uu - 1, vv, zl)
-        dv = back(uu, vv + 1, zd) - back(uu, vv - 1, zu)
+        du = back(uu + step, vv, zr) - back(uu - step, vv, zl)
+        dv = back(uu, vv + step, zd) - back(uu, vv - step, zu)
         n = np.cross(du, dv)
         n /= np.maximum(np.linalg.norm(n, axis=1), 1e-12)[:, None]
         n[np.sum(n * p, axis=1) > 0] *= -1.0
@@ -216,3 +236,17 @@ class AttachedSurface:
         n = n[good] / nn[good, None]
         w = np.minimum(self.weight[idx[good]] / (2.0 * c.min_weight), 1.0)
         return p[good], n, w
+
+
+def _box_smoothed(depth: np.ndarray, box: int, edge_fraction: float) -> np.ndarray:
+    """Box mean of ``depth`` (H, W) metres over ``box`` x ``box`` pixels where the whole box has depth and
+    its depths span less than ``edge_fraction`` of the mean; 0 elsewhere (a hole or a depth step)."""
+    if box <= 1:
+        return depth.copy()
+    valid = depth > 0
+    mean = ndimage.uniform_filter(depth, box, mode="constant")
+    full = ndimage.uniform_filter(valid.astype(np.float64), box, mode="constant") > 1.0 - 1e-9
+    hi = ndimage.maximum_filter(np.where(valid, depth, 0.0), box, mode="constant")
+    lo = ndimage.minimum_filter(np.where(valid, depth, np.inf), box, mode="constant")
+    ok = full & (hi - lo < edge_fraction * mean)
+    return np.where(ok, mean, 0.0)
