@@ -104,7 +104,7 @@ class ICGConfig:
     attached_learn_sigma_rot: float = 0.07
     attached_settle_s: float = 0.0
     attached_stride: int = 3
-    attached_seed_votes: float = 16.0
+    attached_seed_votes: float = 8.0
     attached_half_life_s: float = 2.0
     drop_occluded_lines: bool = True
     occluder_reach_px: float = 2.0
