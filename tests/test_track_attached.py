@@ -242,3 +242,35 @@ def test_a_voxel_keeps_the_mean_of_its_pixels() -> None:
     assert len(p) > 20
     assert np.median(np.abs(p[:, 2] - 0.6)) < 0.0003  # each pixel is 1 mm off
     assert np.min(-n[:, 2]) > np.cos(np.radians(5.0))
+
+
+def test_a_hand_learnt_at_a_wrong_start_is_forgotten_when_the_probe_disagrees(probe_vm) -> None:  # type: ignore[no-untyped-def]
+    """A re-initialisation 8 deg off about the probe axis seeds the hand there, and the hand then holds
+    the pose where it was learnt; where the probe's own evidence keeps pointing elsewhere frame after
+    frame (``attached_conflict_sigmas``), the hand is forgotten and the track comes back to the probe."""
+    rng = np.random.default_rng(6)
+    sc = TestScene()
+    poses = sc.sweep(45, rng, length_m=0.04)
+    wrong = make_T(so3_exp(np.array([0.0, 0.0, np.radians(8.0)])), np.zeros(3))
+    final = {}
+    for sigmas in (0.0, 2.0):
+        cfg = ICGConfig(
+            motion_filter=True,
+            min_support_fraction=0.08,
+            occlusion_m=0.01,
+            attached=True,
+            attached_conflict_sigmas=sigmas,
+        )
+        tr = ICGTracker(probe_vm, sc.K, cfg)
+        f0 = sc.render(poses[0], rng)
+        tr.reset(f0.T_C_P @ wrong, f0.color, f0.depth)
+        err = []
+        for T in poses[1:]:
+            f = sc.render(T, rng)
+            r = tr.track(f.color, f.depth)
+            assert r.valid
+            err.append(float(np.degrees(rotation_angle(r.T[:3, :3].T @ f.T_C_P[:3, :3]))))
+        final[sigmas] = float(np.mean(err[-10:]))
+        assert (tr.attached_conflicts > 0) == (sigmas > 0)
+    assert final[2.0] < 1.5
+    assert final[0.0] > 2.0 * final[2.0]

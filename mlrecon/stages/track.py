@@ -255,6 +255,15 @@ class ICGTrackStage(TrackerStage):
             "the attached surface's memory: a voxel's weight halves over this many seconds of learning, s",
             min=1e-3,
         ),
+        "attached_conflict_sigmas": Param(
+            float,
+            2.0,
+            "forget the attached surface when, over attached_conflict_frames frames, the probe's own "
+            "evidence points away from the pose by more than this many of its standard deviations on "
+            "average (a hand learnt at a wrong re-initialisation); 0: never",
+            min=0.0,
+        ),
+        "attached_conflict_frames": Param(int, 15, "frames averaged for attached_conflict_sigmas", min=1),
         "max_rotation_sigma_deg": Param(
             float,
             0.0,
@@ -294,6 +303,8 @@ class ICGTrackStage(TrackerStage):
             attached_sigma_m=float(self.pv["attached_sigma_m"]),
             attached_settle_s=float(self.pv["attached_settle_s"]),
             attached_half_life_s=float(self.pv["attached_half_life_s"]),
+            attached_conflict_sigmas=float(self.pv["attached_conflict_sigmas"]),
+            attached_conflict_frames=int(self.pv["attached_conflict_frames"]),
         )
         self.tracker: ICGTracker | None = None
         self.last_tracked_t: int | None = None

@@ -65,6 +65,8 @@ class ICGConfig:
     under ``attached_learn_sigma_rot`` (rad); ``attached_stride`` is the pixel step of that learning;
     :meth:`ICGTracker.reset` with a depth frame seeds it from that frame at every pixel with
     ``attached_seed_votes`` votes (0: no seeding), after forgetting what the previous track learnt;
+    ``attached_conflict_sigmas`` / ``attached_conflict_frames`` forget the surface when the probe's own
+    evidence keeps disagreeing with it (:meth:`ICGTracker._check_conflict`; 0: never);
     ``attached_half_life_s`` is how fast the surface forgets while it learns (a longer memory averages the
     small pose errors of many frames out instead of following them: with 0.5 s the hand model followed
     the pose and the turn about the probe axis drifted by 3-7 degrees over 20 s scans with most of the
@@ -106,6 +108,8 @@ class ICGConfig:
     attached_stride: int = 3
     attached_seed_votes: float = 8.0
     attached_half_life_s: float = 2.0
+    attached_conflict_sigmas: float = 2.0
+    attached_conflict_frames: int = 15
     drop_occluded_lines: bool = True
     occluder_reach_px: float = 2.0
     splat_radius_px: int = 5
@@ -400,6 +404,8 @@ class ICGTracker:
         self.velocity = np.zeros(6)
         self.P = self._initial_covariance()
         self.since_reset_s = 0.0
+        self.conflict: list[np.ndarray] = []  # whitened probe-only offsets of the last frames
+        self.attached_conflicts = 0  # times the attached surface was forgotten for disagreeing
         self.attached: AttachedSurface | None = None
         if self.cfg.attached:
             sp = view_model.surface_points.reshape(-1, 3)
@@ -437,6 +443,7 @@ class ICGTracker:
         if color is not None:
             self.hist = ColorHistograms(self.cfg.hist_bits)
             self._update_histograms(color, rate=1.0)
+        self.conflict = []
         if self.attached is not None:
             self.attached.clear()  # what was learnt along the previous track may have been learnt wrong
             if depth is not None and self.cfg.attached_seed_votes > 0:
@@ -631,6 +638,7 @@ class ICGTracker:
         T = T_pred.copy()
         H_data = np.zeros((6, 6))
         H_probe_c = np.zeros((6, 6))
+        probe_offset = np.zeros(6)
         attached_pts = self.attached.points() if self.attached is not None else None
         for k in range(cfg.n_passes):
             radius = cfg.depth_radii_m[min(k, len(cfg.depth_radii_m) - 1)]
@@ -661,6 +669,7 @@ class ICGTracker:
                 H = np.zeros((6, 6))
                 g = np.zeros(6)
                 H_att = np.zeros((6, 6))
+                ga = np.zeros(6)
                 if n_d:
                     p = sp_m @ R.T + t
                     n = sn_m @ R.T
@@ -691,6 +700,8 @@ class ICGTracker:
                     H_probe_c = A.T @ H_probe @ A
                     e = centred_deviation(T, T_pred, c_m)
                     d = -np.linalg.solve(H_data + lam + prior, A.T @ g + prior @ e)
+                    # where the probe's own evidence alone would put the pose, from the pose after this step
+                    probe_offset = -np.linalg.solve(H_probe_c + lam, A.T @ (g - ga)) - d
                     T = se3_exp(A @ d) @ T
                 else:
                     T = se3_exp(-np.linalg.solve(H + lam, g)) @ T
@@ -723,6 +734,8 @@ class ICGTracker:
             self.T = T
             self.since_reset_s += dt
             settled = self.since_reset_s >= cfg.attached_settle_s
+            if self.attached is not None and centred and cfg.attached_conflict_sigmas > 0:
+                self._check_conflict(probe_offset, H_probe_c + lam)
             if self.attached is not None and settled and frac >= cfg.attached_learn_fraction:
                 if not probe_sigma_rot > cfg.attached_learn_sigma_rot:  # nan (no centred step) learns too
                     self.attached.update(T, depth, self.K, dt)
@@ -731,6 +744,33 @@ class ICGTracker:
         else:
             self.T = None
         return TrackResult(T, valid, frac, occ_frac, n_d, n_r, sigma_rot, probe_sigma_rot)
+
+    def _check_conflict(self, offset: np.ndarray, info: np.ndarray) -> None:
+        """Forget the attached surface when the probe's own evidence keeps disagreeing with it.
+
+        ``offset`` (6,) is the step (twist about the model centre) from this frame's pose to where the
+        probe's own depth and region terms alone would put it, ``info`` (6, 6) their information. Whitened
+        by that information, a right hand model leaves offsets of about one standard deviation that change
+        sign from frame to frame; a hand model learnt at a wrong pose (a re-initialisation a few degrees
+        off) holds the pose away from where the probe points, frame after frame. When the mean whitened
+        offset over ``attached_conflict_frames`` frames exceeds ``attached_conflict_sigmas``, the surface
+        is cleared: the probe's evidence carries the pose, and the surface is learnt again from the
+        frames that pass the learning gate."""
+        cfg = self.cfg
+        try:
+            L = np.linalg.cholesky(info)
+        except np.linalg.LinAlgError:
+            return
+        self.conflict.append(L.T @ offset)
+        n = max(int(cfg.attached_conflict_frames), 1)
+        self.conflict = self.conflict[-n:]
+        if len(self.conflict) < n:
+            return
+        if float(np.linalg.norm(np.mean(self.conflict, axis=0))) > cfg.attached_conflict_sigmas:
+            assert self.attached is not None
+            self.attached.clear()
+            self.conflict = []
+            self.attached_conflicts += 1
 
     def rotation_sigma(self) -> float:
         """Posterior standard deviation of the pose's rotation along its least certain axis, radians
