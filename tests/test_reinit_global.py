@@ -587,3 +587,140 @@ def test_unanimous_votes_decide_the_twin_on_a_dozen_visible_pixels(
     assert not search(12, [(0.27, 12), (0.0, 0), (-0.08, 4), (0.0, 0)]).valid
     assert st.last_reason == "twin undecided"
     assert search(24, [(0.27, 24), (0.0, 0), (-0.08, 4)]).valid
+
+
+def _turned(T: np.ndarray, deg: float, dx: float = 0.0) -> np.ndarray:
+    """``T`` (4, 4) turned by ``deg`` about the probe axis (z of {P}) and moved by ``dx`` metres along x of
+    the camera."""
+    from mlrecon.geometry.transforms import make_T, so3_exp
+
+    X = T @ make_T(so3_exp(np.radians([0.0, 0.0, deg])), np.zeros(3))
+    X[0, 3] += dx
+    return X
+
+
+def _checks_with_a_new_wrong_best(T0: np.ndarray) -> list[object]:
+    """Three searches 1/3 s apart while the probe moves 5 mm a check: at each the best-scored refined pose
+    is a different wrong one (35, 75, 115 degrees about the axis), the right pose scores 0.03 lower."""
+    from mlrecon.track.global_search import SearchResult
+
+    out = []
+    for k, wrong in enumerate((35.0, 75.0, 115.0)):
+        dx = 0.005 * k
+        right = _turned(T0, 2.0 * k - 1.0, dx)  # the search leaves it a degree or two off
+        tried = [
+            (0.75, _turned(T0, wrong, dx)),
+            (0.72, right),
+            (0.72, _turned(right, 6.0)),
+            (0.4, _turned(T0, 0.0, dx + 0.05)),
+        ]
+        c = T0[:3, 3] + np.array([dx, 0.0, 0.0])
+        out.append(SearchResult(tried[0][1], 0.75, 0.9, 0.9, 1, 0.72, 0.3, (60, 50), tried=tried, centroid=c))
+    return out
+
+
+def test_hypotheses_accumulate_over_consecutive_searches() -> None:
+    # one frame's best is wrong (a different wrong pose at each check), the right pose scores a few
+    # hundredths lower at every check: summed over the checks the right one wins; a wrong pose that is
+    # found as often and scores as well is a rival the sum does not overrule
+    from mlrecon.geometry.transforms import make_T, pose_difference, so3_exp
+    from mlrecon.track.global_search import accumulate, cluster_tried, pick_accumulated
+
+    T0 = make_T(so3_exp(np.array([0.3, -0.2, 0.4])), np.array([0.02, -0.01, 0.45]))
+    checks = _checks_with_a_new_wrong_best(T0)
+    # the distinct hypotheses of one search: the two poses 6 deg apart are one
+    assert len(cluster_tried(checks[0].tried)) == 3  # type: ignore[attr-defined]
+    hyps: list = []
+    picked = []
+    c_prev = None
+    for res in checks:
+        shift = None if c_prev is None else res.centroid - c_prev  # type: ignore[attr-defined]
+        hyps = accumulate(hyps, res, shift=shift, n_checks=3)  # type: ignore[arg-type]
+        c_prev = res.centroid  # type: ignore[attr-defined]
+        picked.append(pick_accumulated(hyps, 0.3, 2))
+    assert picked[0][0] is None  # a single frame decides nothing new
+    for (best, margin), res in zip(picked[1:], checks[1:], strict=True):
+        assert best is not None and margin >= 0.3
+        dt, da = pose_difference(best.T, res.tried[1][1])  # type: ignore[attr-defined]
+        assert dt < 1e-6 and da < 1e-6  # the right pose, in the latest frame
+        assert best.scores[-2:] == [0.72, 0.72]
+    # a wrong pose found at every check with the same score: no winner
+    hyps = []
+    for k, res in enumerate(checks):
+        tried = list(res.tried) + [(0.72, _turned(T0, 60.0, 0.005 * k))]  # type: ignore[attr-defined]
+        res2 = type(res)(res.T, 0.75, 0.9, 0.9, 1, tried=tried, centroid=res.centroid)  # type: ignore[attr-defined]
+        hyps = accumulate(hyps, res2, n_checks=3)
+    assert pick_accumulated(hyps, 0.3, 2)[0] is None
+
+
+def test_a_hypothesis_that_wins_over_checks_is_emitted(cache: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the stage: the single-frame rival rule refuses every one of these checks (the best's rival within
+    # min_margin, and the best differs from check to check, so two searches never agree); summed over
+    # consecutive checks the right pose wins at the second, and its twin test (here: decided) still applies.
+    # With accum_checks 1 the stage refuses them all, as before.
+    import mlrecon.stages.reinit as reinit
+    from mlrecon.geometry.transforms import pose_difference
+
+    div = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True, True, "tracker has no pose")
+    times = (1.0, 1.33, 1.67)
+    for n_acc, first_valid in ((1, None), (3, 1)):
+        st, T_true = _stage_with_frame(cache, times)
+        st.params["polish_frames"] = 0
+        st.params["accum_checks"] = n_acc
+        checks = _checks_with_a_new_wrong_best(T_true)
+
+        def decided(res: object, *a: object, **k: object) -> object:
+            import dataclasses
+
+            return dataclasses.replace(
+                res, twin_votes=[(0.4, 40), (0.3, 30)], twin_margin=0.3, twin_pixels=(60, 50)
+            )  # type: ignore[call-overload]
+
+        monkeypatch.setattr(reinit, "twin_decision", decided)
+        monkeypatch.setattr(reinit, "render_score", lambda *a, **k: (0.72, 0.9, 0.9))
+        got = []
+        for i, t in enumerate(int(round(x * 1e9)) for x in times):
+            monkeypatch.setattr(reinit, "global_search", lambda *a, r=checks[i], **k: r)
+            pose = _pose(st.process("divergence", t, div))
+            got.append(pose)
+            if pose.valid:
+                break
+        valid = [i for i, p in enumerate(got) if p.valid]
+        if first_valid is None:
+            assert not valid and st.last_reason == "rival"
+        else:
+            assert valid == [first_valid]
+            assert st.last_reason == "rival, but the hypothesis won over consecutive checks"
+            dt, da = pose_difference(got[first_valid].T, checks[first_valid].tried[1][1])  # type: ignore[attr-defined]
+            assert dt < 1e-6 and da < 1e-6
+            assert st.hyps == []  # a new track: the next divergence starts afresh
+
+
+def test_search_follows_a_carried_hypothesis(cache: Path) -> None:
+    # an earlier frame's pose, carried into the search as an extra start, moved by the change of the masked
+    # depth's centroid and refined, lands on the probe of this frame
+    from mlrecon.geometry.transforms import pose_difference
+
+    vm = cached_view_model(make_linear_probe(), cache, n_views=500)
+    sc = TestScene(width=320, height=240)
+    rng = np.random.default_rng(2)
+    f0 = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.1, 0.2, 0.3])), rng)
+    f1 = sc.render(sc.probe_pose_W(0.006, 0.0, np.array([0.1, 0.2, 0.33])), rng)
+    r0 = global_search(vm, sc.probe, f0.mask, f0.depth, f0.color, sc.K, n_candidates=16, n_refine=1)
+    assert r0.centroid is not None and r0.carried == []
+    r1 = global_search(
+        vm,
+        sc.probe,
+        f1.mask,
+        f1.depth,
+        f1.color,
+        sc.K,
+        n_candidates=16,
+        n_refine=1,
+        carry=[f0.T_C_P],
+        carry_centroid=r0.centroid,
+    )
+    assert len(r1.carried) == 1
+    assert any(pose_difference(X, r1.carried[0])[1] < 1e-9 for _s, X in r1.tried)
+    dt, da = pose_difference(r1.carried[0], f1.T_C_P)
+    assert dt < 0.004 and da < 4.0
