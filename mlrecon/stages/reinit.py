@@ -114,7 +114,16 @@ class GlobalReinit(Stage):
     ``confirm_checks`` consistent checks in a row (the differing parts came into view). A mesh that looks the
     same turned half a turn about its axis (:func:`~mlrecon.track.twin.looks_half_turn_symmetric`,
     measured once at setup and said once in the log) never decides the twin from the camera: its poses
-    are all flagged unless a decided prior exists."""
+    are all flagged unless a decided prior exists.
+
+    **Over consecutive checks.** The distinct refined poses of each search are kept as hypotheses with
+    their scores over the last ``accum_checks`` searches (consecutive: at most ``accum_gap_s`` apart),
+    carried into the next search as extra starts and matched to its poses by position
+    (:func:`~mlrecon.track.global_search.accumulate`). Where the single-frame rival rule refuses, the
+    hypothesis whose summed score beats every other's by ``accum_margin``, found at ``accum_min_checks``
+    of those searches and in this one, is taken instead; the score floor and the twin rules still apply,
+    and with ``accum_twin`` a hypothesis keeps the side of its 180-degree twin that one of its frames
+    decided while it was matched."""
 
     @property
     def pv(self) -> dict[str, Any]:

@@ -22,6 +22,11 @@
    ``SearchResult.twin_votes`` keeps every vote so that a caller can ask whether they all agree.
 5. ``SearchResult.rival_score`` is the best score of a refined pose far from the best and from its twin:
    a caller rejects the search when a rival comes too close (the frame does not decide the pose).
+6. Over consecutive searches (:func:`accumulate`, :func:`pick_accumulated`): the distinct refined poses
+   (:func:`cluster_tried`) of each search are matched to the previous search's, moved by the change of
+   the masked depth's centroid, and their scores summed; the previous hypotheses also enter the search as
+   extra starts (``carry``). With the hand over most of the probe one frame's scores hardly tell the
+   right pose from wrong ones, but a wrong best pose is rarely found again at the next check.
 """
 
 from __future__ import annotations
