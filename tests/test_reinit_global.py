@@ -724,3 +724,24 @@ def test_search_follows_a_carried_hypothesis(cache: Path) -> None:
     assert any(pose_difference(X, r1.carried[0])[1] < 1e-9 for _s, X in r1.tried)
     dt, da = pose_difference(r1.carried[0], f1.T_C_P)
     assert dt < 0.004 and da < 4.0
+
+
+def test_a_hypothesis_keeps_the_twin_side_its_frame_decided() -> None:
+    # the frame of check 0 decides the twin of its best pose; matched at check 1 (the search's pose there
+    # is the twin side, the frame cannot decide), the hypothesis is on check 0's side; a frame that
+    # decides the other side contests it
+    from mlrecon.geometry.transforms import make_T, pose_difference, so3_exp
+    from mlrecon.track.global_search import SearchResult, accumulate
+    from mlrecon.track.twin import FLIP
+
+    T0 = make_T(so3_exp(np.array([0.3, -0.2, 0.4])), np.array([0.02, -0.01, 0.45]))
+    T1 = _turned(T0, 3.0, 0.004)
+    r0 = SearchResult(T0, 0.7, 0.9, 0.9, 1, tried=[(0.7, T0), (0.6, _turned(T0, 60.0))])
+    r1 = SearchResult(T1 @ FLIP, 0.7, 0.9, 0.9, 1, tried=[(0.7, T1 @ FLIP), (0.65, _turned(T1, 70.0))])
+    hyps = accumulate([], r0, twin_T=T0)
+    assert hyps[0].twin_T is not None and pose_difference(hyps[0].twin_T, T0)[1] < 1e-6
+    h1 = accumulate(hyps, r1)
+    assert h1[0].scores[-2:] == [0.7, 0.7] and h1[0].twin_T is not None
+    assert pose_difference(h1[0].T, T1)[1] < 1e-6  # turned back to the decided side
+    h2 = accumulate(hyps, r1, twin_T=T1 @ FLIP)  # this frame decides the other side
+    assert h2[0].twin_T is None
