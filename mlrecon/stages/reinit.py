@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterable
 from typing import Any
 
@@ -14,17 +13,7 @@ from mlrecon.render.rasterizer import render
 from mlrecon.runtime.messages import CameraInfo, DivergenceCheck, Image, Pose, Scalar
 from mlrecon.runtime.stage import InputPort, Out, OutputPort, Param, Stage, register_stage
 from mlrecon.stages.detect import TWIN_REASON
-from mlrecon.track.global_search import (
-    Hypothesis,
-    SearchResult,
-    accumulate,
-    global_search,
-    pick_accumulated,
-    polish,
-    render_score,
-    rival_score,
-    twin_decision,
-)
+from mlrecon.track.global_search import SearchResult, global_search, polish, render_score, rival_score
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
 from mlrecon.track.twin import FLIP, looks_half_turn_symmetric, twin_costs
 from mlrecon.track.view_model import cached_view_model
@@ -114,16 +103,7 @@ class GlobalReinit(Stage):
     ``confirm_checks`` consistent checks in a row (the differing parts came into view). A mesh that looks the
     same turned half a turn about its axis (:func:`~mlrecon.track.twin.looks_half_turn_symmetric`,
     measured once at setup and said once in the log) never decides the twin from the camera: its poses
-    are all flagged unless a decided prior exists.
-
-    **Over consecutive checks.** The distinct refined poses of each search are kept as hypotheses with
-    their scores over the last ``accum_checks`` searches (consecutive: at most ``accum_gap_s`` apart),
-    carried into the next search as extra starts and matched to its poses by position
-    (:func:`~mlrecon.track.global_search.accumulate`). Where the single-frame rival rule refuses, the
-    hypothesis whose summed score beats every other's by ``accum_margin``, found at ``accum_min_checks``
-    of those searches and in this one, is taken instead; the score floor and the twin rules still apply,
-    and with ``accum_twin`` a hypothesis keeps the side of its 180-degree twin that one of its frames
-    decided while it was matched."""
+    are all flagged unless a decided prior exists."""
 
     @property
     def pv(self) -> dict[str, Any]:
@@ -274,35 +254,6 @@ class GlobalReinit(Stage):
             "consistent checks in a row (0: never)",
             min=0,
         ),
-        "accum_checks": Param(
-            int,
-            3,
-            "consecutive searches whose hypotheses' scores are summed (the search's distinct refined poses, "
-            "followed from check to check); 1: off, a single frame decides",
-            min=1,
-        ),
-        "accum_margin": Param(
-            float,
-            0.3,
-            "a rival within min_margin is overruled when the best's accumulated score beats every other "
-            "hypothesis's by this",
-            min=0.0,
-        ),
-        "accum_min_checks": Param(
-            int, 2, "... and it was among the refined poses at this many of the summed checks", min=1
-        ),
-        "accum_carry": Param(
-            int, 5, "the best this many hypotheses are carried into the next search as extra starts", min=0
-        ),
-        "accum_gap_s": Param(
-            float, 0.5, "hypotheses older than this (s) are dropped: the checks must be consecutive", min=0.0
-        ),
-        "accum_twin": Param(
-            bool,
-            True,
-            "a followed hypothesis keeps the side of the 180-degree twin that a frame's twin test decided "
-            "(rule 8) while it was followed, until a frame decides the other",
-        ),
         "d_min": Param(float, 0.1, "nearest valid depth, metres", min=0.0),
         "d_max": Param(float, 2.0, "farthest valid depth, metres", min=0.0),
     }
@@ -340,10 +291,6 @@ class GlobalReinit(Stage):
         )
         self.last_polished = False
         self.confirm_run = 0  # consistent checks in a row whose twin test chose the undecided track's pose
-        self.hyps: list[Hypothesis] = []  # hypotheses followed over consecutive searches, best first
-        self.hyp_time: int | None = None  # time of the search they come from
-        self.hyp_centroid: np.ndarray | None = None  # its masked depth's centroid (3,), metres
-        self.last_accumulated: Hypothesis | None = None  # the hypothesis accepted by its accumulated score
 
     def _prior(self, t: int) -> tuple[np.ndarray, bool] | None:
         """The trusted pose (4, 4) and whether its twin was decided, if it is recent enough at ``t``."""
@@ -357,14 +304,6 @@ class GlobalReinit(Stage):
         ``agree_deg``."""
         dt, da = pose_difference(T, T_prev)
         return dt <= float(self.pv["agree_m"]) and da <= float(self.pv["agree_deg"])
-
-    def _agree_up_to_twin(self, T: np.ndarray, X: np.ndarray) -> bool:
-        """Whether poses ``T`` and ``X`` (4, 4) are one hypothesis for the rival rule (within ``rival_m``
-        and ``rival_deg`` of each other or of the other's 180-degree twin)."""
-        r_m, r_deg = float(self.pv["rival_m"]), float(self.pv["rival_deg"])
-        return any(
-            pose_difference(T, Y)[0] <= r_m and pose_difference(T, Y)[1] <= r_deg for Y in (X, X @ FLIP)
-        )
 
     def _confirm(self, t: int, T: np.ndarray) -> bool:
         """Whether a track with an undecided twin is decided at the consistent check ``t``: the twin test
@@ -423,12 +362,6 @@ class GlobalReinit(Stage):
         self._frame = None
         if isinstance(c, Image):
             self._frame = (c.data, np.asarray(d.data, np.float64), np.asarray(m.data) != 0)
-        n_acc = int(self.pv["accum_checks"])
-        gap = float(self.pv["accum_gap_s"])
-        if n_acc <= 1 or self.hyp_time is None or (t - self.hyp_time) * 1e-9 > gap:
-            self.hyps = []  # not consecutive: start afresh
-        carried = self.hyps[: int(self.pv["accum_carry"])]
-        self.last_accumulated = None
         res = global_search(
             self.vm,
             self.mesh,
@@ -449,90 +382,30 @@ class GlobalReinit(Stage):
             twin_voters=int(self.pv["twin_voters"]),
             vote_m=float(self.pv["rival_m"]),
             vote_deg=float(self.pv["rival_deg"]),
-            carry=[h.T for h in carried],
-            carry_centroid=self.hyp_centroid,
         )
         self.last_score = res.score
         self.last_result = res
         self.last_reason = "accepted"
-        min_margin, min_px = float(self.pv["twin_min_margin"]), int(self.pv["twin_min_pixels"])
-        voter_px = int(self.pv["twin_voter_min_pixels"])
-        single_px = int(self.pv["twin_single_min_pixels"])
-        rival_m, rival_deg = float(self.pv["rival_m"]), float(self.pv["rival_deg"])
-        if res.T is None or not res.tried or n_acc <= 1:
-            self.hyps, self.hyp_time = [], None
-        else:
-            decided = not self.symmetric and twin_decided(res, min_margin, min_px, voter_px, single_px)
-            shift = None
-            if self.hyps and res.centroid is not None and self.hyp_centroid is not None:
-                shift = res.centroid - self.hyp_centroid
-            self.hyps = accumulate(
-                self.hyps,
-                res,
-                shift=shift,
-                min_m=rival_m,
-                min_deg=rival_deg,
-                n_checks=n_acc,
-                twin_T=res.T if decided and bool(self.pv["accum_twin"]) else None,
-            )
-            self.hyp_time, self.hyp_centroid = t, res.centroid
         if res.T is None or res.score < float(self.pv["min_score"]):
             self.previous = None
             return self._refuse("score")
         prev, self.previous = self.previous, (t, res.T)
         rival = res.rival_score  # a result without its refined poses keeps the search's own rival
         if res.tried:
-            rival = rival_score(res.T, res.tried, rival_m, rival_deg)
-        carried_side: np.ndarray | None = None  # the twin side a followed hypothesis was decided on
+            rival = rival_score(res.T, res.tried, float(self.pv["rival_m"]), float(self.pv["rival_deg"]))
         if res.score - rival < float(self.pv["min_margin"]):
             gap = float(self.pv["agree_gap_s"])
             if prev is None or gap <= 0 or (t - prev[0]) * 1e-9 > gap or not self._agree(res.T, prev[1]):
-                acc = self._accumulated(m, d, c, res)
-                if acc is None:
-                    return self._refuse("rival")
-                res, carried_side = acc
-                self.last_reason = "rival, but the hypothesis won over consecutive checks"
-            else:
-                self.last_reason = "rival, but the previous search agrees"
+                return self._refuse("rival")
+            self.last_reason = "rival, but the previous search agrees"
         T = res.T
-        assert T is not None
-        if carried_side is None and bool(self.pv["accum_twin"]):
-            carried_side = next(
-                (
-                    h.twin_T
-                    for h in self.hyps
-                    if h.twin_T is not None and h.seen >= 2 and self._agree_up_to_twin(T, h.T)
-                ),
-                None,
-            )
         prior = self._prior(t)
         keep = None if prior is None else twin_by_prior(T, prior[0], float(self.pv["prior_max_deg"]))
         prior_decided = prior is not None and prior[1]
-        frame_decides = not self.symmetric and twin_decided(res, min_margin, min_px, voter_px, single_px)
-        if carried_side is not None:
-            side = twin_by_prior(T, carried_side, 90.0)
-            if frame_decides and side is False:
-                return self._refuse("twin against the followed hypothesis")
-            if not frame_decides:
-                # the followed hypothesis's side, decided by an earlier frame's twin test (rule 8 there)
-                if prior_decided and keep is not None and keep != side:
-                    return self._refuse("twin against the prior")
-                if not side:
-                    T = T @ FLIP
-                    res = dataclasses.replace(res, T=T)
-                    res.score = render_score(
-                        self.mesh,
-                        T,
-                        m.data != 0,
-                        np.asarray(d.data, np.float64),
-                        self.K,
-                        color=c.data if isinstance(c, Image) else None,
-                    )[0]
-                    if res.score < float(self.pv["min_score"]):
-                        return self._refuse("score")
-                self.last_reason = "twin by the followed hypothesis (decided at an earlier check)"
-                return self._emit(T, True)
-        if frame_decides:
+        min_margin, min_px = float(self.pv["twin_min_margin"]), int(self.pv["twin_min_pixels"])
+        voter_px = int(self.pv["twin_voter_min_pixels"])
+        single_px = int(self.pv["twin_single_min_pixels"])
+        if not self.symmetric and twin_decided(res, min_margin, min_px, voter_px, single_px):
             if keep is False and prior_decided:
                 return self._refuse("twin against the prior")
             return self._emit(T, True)
@@ -569,44 +442,6 @@ class GlobalReinit(Stage):
         self.last_reason = "twin by the prior"
         return self._emit(T, True)
 
-    def _accumulated(
-        self, m: Image, d: Image, c: Any, res: SearchResult
-    ) -> tuple[SearchResult, np.ndarray | None] | None:
-        """The hypothesis that won over consecutive searches (:func:`~mlrecon.track.global_search.
-        pick_accumulated`) as a search result in this frame (its pose re-scored and twin-tested like the
-        search's best), with the twin side carried with it (None: none), or None: no hypothesis wins, or
-        its score in this frame is under ``min_score``."""
-        best, margin = pick_accumulated(
-            self.hyps, float(self.pv["accum_margin"]), int(self.pv["accum_min_checks"])
-        )
-        if best is None or best.scores[-1] < float(self.pv["min_score"]) or self.K is None:
-            return None
-        mask = np.asarray(m.data) != 0
-        depth = np.asarray(d.data, np.float64)
-        color = c.data if isinstance(c, Image) else None
-        score, iou, ds = render_score(self.mesh, best.T, mask, depth, self.K, color=color)
-        out = SearchResult(best.T, score, iou, ds, res.n_hypotheses, tried=res.tried, centroid=res.centroid)
-        if not self.symmetric:
-            out = twin_decision(
-                out,
-                self.mesh,
-                mask,
-                depth,
-                self.K,
-                color,
-                twin_voters=int(self.pv["twin_voters"]),
-                vote_m=float(self.pv["rival_m"]),
-                vote_deg=float(self.pv["rival_deg"]),
-            )
-        if out.score < float(self.pv["min_score"]):
-            return None
-        self.last_accumulated = best
-        self.context.log(
-            f"accumulated hypothesis: scores {[round(s, 3) for s in best.scores]}, margin {margin:.3f}"
-            f"{', twin side carried' if best.twin_T is not None else ''}"
-        )
-        return out, best.twin_T
-
     def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
         t = log_time_ns
         if port == "calibration":
@@ -629,11 +464,9 @@ class GlobalReinit(Stage):
             self.confirm_run = 0
             if payload.reason == TWIN_REASON:
                 self.trusted = None  # the pose it came from was the twin
-                self.hyps = []
             pose = self.search(t)
             if not pose.valid:
                 return [Out("pose", t, pose)]
-            self.hyps = []  # a new track: its next divergence starts afresh
             self.track_decided = self.decided_now
             flag = Scalar(1.0 if self.decided_now else 0.0, "twin_decided")
             return [Out("pose", t, pose), Out("twin", t, flag)]

@@ -22,11 +22,6 @@
    ``SearchResult.twin_votes`` keeps every vote so that a caller can ask whether they all agree.
 5. ``SearchResult.rival_score`` is the best score of a refined pose far from the best and from its twin:
    a caller rejects the search when a rival comes too close (the frame does not decide the pose).
-6. Over consecutive searches (:func:`accumulate`, :func:`pick_accumulated`): the distinct refined poses
-   (:func:`cluster_tried`) of each search are matched to the previous search's, moved by the change of
-   the masked depth's centroid, and their scores summed; the previous hypotheses also enter the search as
-   extra starts (``carry``). With the hand over most of the probe one frame's scores hardly tell the
-   right pose from wrong ones, but a wrong best pose is rarely found again at the next check.
 """
 
 from __future__ import annotations
@@ -59,9 +54,7 @@ class SearchResult:
     (:func:`~mlrecon.track.twin.twin_pixels`); ``tried``: every refined pose as (score, (4, 4) pose), in
     the order tried; ``twin_votes``: per voter of the twin test (:func:`~mlrecon.track.twin.twin_votes`),
     how much more ``T``'s twin costs than ``T`` (negative: that voter prefers the twin) and its visible
-    differing pixels. ``twin_margin`` is the smallest vote (negative when the votes disagree).
-    ``centroid``: (3,) the robust centroid of the masked depth, metres (None where nothing was searched);
-    ``carried``: the refined poses (4, 4) of the ``carry`` starts, in their order (also in ``tried``)."""
+    differing pixels. ``twin_margin`` is the smallest vote (negative when the votes disagree)."""
 
     T: np.ndarray | None
     score: float
@@ -73,8 +66,6 @@ class SearchResult:
     twin_pixels: tuple[int, int] = (0, 0)
     tried: list[tuple[float, np.ndarray]] = dataclasses.field(default_factory=list)
     twin_votes: list[tuple[float, int]] = dataclasses.field(default_factory=list)
-    centroid: np.ndarray | None = None
-    carried: list[np.ndarray] = dataclasses.field(default_factory=list)
 
 
 def _rot_a_to_b(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -273,8 +264,6 @@ def global_search(
     twin_voters: int = 5,
     vote_m: float = 0.015,
     vote_deg: float = 20.0,
-    carry: tuple[np.ndarray, ...] | list[np.ndarray] = (),
-    carry_centroid: np.ndarray | None = None,
 ) -> SearchResult:
     """Find the object's pose from its segmentation and the depth (see the module docstring).
 
@@ -326,11 +315,6 @@ def global_search(
     twin_voters : int
         The twin test is run at this many of the best refined poses within ``vote_m`` metres and
         ``vote_deg`` degrees of the best pose or its twin (1: at the best pose only, the older rule).
-    carry : sequence of ndarray
-        (4, 4) poses of an earlier frame's hypotheses (:func:`accumulate`): each is moved by the change of
-        the masked depth's centroid since that frame (``carry_centroid``, (3,) metres; not moved without
-        it), refined and render-scored like the search's own candidates, and its refined pose is kept in
-        ``SearchResult.carried`` (the hypothesis followed into this frame).
     refine_region : bool
         Use the tracker's region (colour contour) term in the full refinement too. Off by default: with
         the hand over much of the probe it drags even the true pose away (on the development scans, three
@@ -450,13 +434,6 @@ def global_search(
         make_T(so3_exp(np.array([0.0, 0.0, 2 * np.pi * k / axis_turns])), np.zeros(3))
         for k in range(axis_turns)
     ]
-    carried: list[np.ndarray] = []
-    for T_h in carry:
-        # an earlier frame's hypothesis, followed into this frame: the probe moved with the mask's centroid
-        T0 = np.array(T_h, float)
-        if carry_centroid is not None:
-            T0[:3, 3] += c - np.asarray(carry_centroid, float)
-        carried.append(refine_and_score(T0)[1])
     for T_c in starts:
         # each candidate turned about the probe axis (z of {P}) by multiples of 360 / axis_turns degrees,
         # each refined and then its refined result's 180-degree twin too: every linear probe is nearly
@@ -475,226 +452,29 @@ def global_search(
     if best.T is not None and twin_check:
         # the whole-image score hardly tells the best pose from its 180-degree twin: let the pixels where
         # the two differ (the probe's asymmetric parts) decide, at several of the search's poses near it
-        best = twin_decision(
-            best, mesh, m, depth, K, color, twin_voters=twin_voters, vote_m=vote_m, vote_deg=vote_deg
+        votes = twin_votes(
+            mesh,
+            best.T,
+            tried,
+            m,
+            depth,
+            K,
+            color,
+            k=max(int(twin_voters), 1),
+            near_m=vote_m,
+            near_deg=vote_deg,
         )
-    best.centroid = c
-    best.carried = carried
+        if sum(v for v, _n in votes) < 0:
+            T_twin = best.T @ FLIP
+            score, iou, ds = render_score(mesh, T_twin, m, depth, K, color=color)
+            best = SearchResult(T_twin, score, iou, ds, len(R), best.rival_score, tried=tried)
+            votes = [(-v, n) for v, n in votes]
+        best.twin_votes = votes
+        best.twin_margin = min((v for v, _n in votes), default=float("nan"))
+        T_fin = best.T
+        assert T_fin is not None
+        best.twin_pixels = twin_pixels(mesh, T_fin, T_fin @ FLIP, depth, K, color=color, mask=m)
     return best
-
-
-def twin_decision(
-    res: SearchResult,
-    mesh: Mesh,
-    mask: np.ndarray,
-    depth: np.ndarray,
-    K: np.ndarray,
-    color: np.ndarray | None,
-    *,
-    twin_voters: int = 5,
-    vote_m: float = 0.015,
-    vote_deg: float = 20.0,
-) -> SearchResult:
-    """The twin test of ``res.T`` as votes of ``res.tried`` (:func:`~mlrecon.track.twin.twin_votes`):
-    a copy of ``res`` with ``T`` turned to its 180-degree twin (and re-scored) when the votes' margins sum
-    in the twin's favour, and ``twin_votes``, ``twin_margin``, ``twin_pixels`` filled in.
-
-    Parameters
-    ----------
-    res : SearchResult
-        A search's result (``T`` not None) with its refined poses ``tried``.
-    mask : ndarray
-        (H, W) bool segmentation.
-    depth : ndarray
-        (H, W) metres.
-    K : ndarray
-        (3, 3).
-    color : ndarray or None
-        (H, W, 3) uint8.
-
-    Returns
-    -------
-    SearchResult
-    """
-    assert res.T is not None
-    out = dataclasses.replace(res)
-    votes = twin_votes(
-        mesh,
-        res.T,
-        res.tried,
-        mask,
-        depth,
-        K,
-        color,
-        k=max(int(twin_voters), 1),
-        near_m=vote_m,
-        near_deg=vote_deg,
-    )
-    T = res.T
-    if sum(v for v, _n in votes) < 0:
-        T = res.T @ FLIP
-        out.T = T
-        out.score, out.iou, out.depth_score = render_score(mesh, T, mask, depth, K, color=color)
-        votes = [(-v, n) for v, n in votes]
-    out.twin_votes = votes
-    out.twin_margin = min((v for v, _n in votes), default=float("nan"))
-    out.twin_pixels = twin_pixels(mesh, T, T @ FLIP, depth, K, color=color, mask=mask)
-    return out
-
-
-def _near_up_to_twin(X: np.ndarray, T: np.ndarray, min_m: float, min_deg: float) -> bool:
-    """Whether pose ``X`` (4, 4) is within ``min_m`` metres and ``min_deg`` degrees of ``T`` (4, 4) or of
-    its 180-degree twin: the same hypothesis for the rival rule."""
-    for ref in (T, T @ FLIP):
-        dt, da = pose_difference(X, ref)
-        if dt <= min_m and da <= min_deg:
-            return True
-    return False
-
-
-@dataclasses.dataclass
-class Hypothesis:
-    """One pose hypothesis followed over consecutive searches (:func:`accumulate`).
-
-    ``T`` (4, 4) T_C_M: its pose in the latest frame (the best-scored refined pose of its cluster, turned
-    to ``twin_T``'s side where that is set); ``scores``: its best rendered score at each of the last
-    checks, oldest first, 0 where it was not among the refined poses; ``twin_T``: (4, 4) or None, the
-    pose in the latest frame on the side of the 180-degree twin that a frame's twin test decided while
-    this hypothesis was followed (None: undecided, or contested by a later frame)."""
-
-    T: np.ndarray
-    scores: list[float]
-    twin_T: np.ndarray | None = None
-
-    @property
-    def total(self) -> float:
-        """The accumulated score: the sum of ``scores`` (a check that missed it adds 0)."""
-        return float(sum(self.scores))
-
-    @property
-    def seen(self) -> int:
-        """At how many of the kept checks it was among the refined poses."""
-        return sum(1 for s in self.scores if s > 0)
-
-
-def cluster_tried(
-    tried: list[tuple[float, np.ndarray]], min_m: float = 0.015, min_deg: float = 20.0
-) -> list[tuple[float, np.ndarray]]:
-    """The distinct hypotheses among a search's refined poses: best-scored first, each pose joins the
-    first kept one within ``min_m`` metres and ``min_deg`` degrees of it or of its 180-degree twin (the
-    rival rule's radius: poses of one basin and the twin are one hypothesis), else starts a new one.
-
-    Returns
-    -------
-    list of (float, ndarray)
-        (score, (4, 4) pose) of each hypothesis's best pose, best first.
-    """
-    out: list[tuple[float, np.ndarray]] = []
-    for score, X in sorted(tried, key=lambda p: -p[0]):
-        if not any(_near_up_to_twin(X, Y, min_m, min_deg) for _s, Y in out):
-            out.append((float(score), np.asarray(X, float)))
-    return out
-
-
-def _side(T: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """``T`` or its 180-degree twin, whichever rotation is nearer ``ref``'s (both (4, 4))."""
-    a = pose_difference(T, ref)[1]
-    b = pose_difference(T @ FLIP, ref)[1]
-    return np.asarray(T if a <= b else T @ FLIP, float)
-
-
-def accumulate(
-    previous: list[Hypothesis],
-    res: SearchResult,
-    *,
-    shift: np.ndarray | None = None,
-    min_m: float = 0.015,
-    min_deg: float = 20.0,
-    n_checks: int = 3,
-    twin_T: np.ndarray | None = None,
-) -> list[Hypothesis]:
-    """The hypotheses after one more search: each of ``previous`` (the check before's), moved by
-    ``shift`` ((3,) metres: the change of the masked depth's centroid), is matched to the best-scored
-    distinct refined pose of ``res`` (:func:`cluster_tried`, which includes the ``carry`` starts' results)
-    within ``min_m`` metres and ``min_deg`` degrees of it or of its 180-degree twin, best accumulated
-    hypothesis first, each cluster to one hypothesis; that score joins its history of the last ``n_checks``
-    checks, and 0 where none is near (a hypothesis whose kept history is all 0 is dropped). Clusters that
-    no hypothesis matched start new ones (0 for the earlier checks).
-
-    A hypothesis is the same one at two checks only if this frame's search finds a pose where it was
-    predicted: following a pose by refining it into the next frame is not enough (with the hand over most
-    of the probe the refinement turns a wrong pose and the right one alike 20-60 degrees about the axis
-    from check to check, and each keeps scoring as well as the other).
-
-    ``twin_T`` (4, 4): the frame's twin test decided that pose (the search's best, ``res.T``) over its
-    twin; a hypothesis matched from a decided one keeps its side (``Hypothesis.twin_T``) unless this
-    frame decides the other (then it is contested: None).
-
-    Returns
-    -------
-    list of Hypothesis
-        Best accumulated score first.
-    """
-    clusters = cluster_tried(res.tried, min_m, min_deg)
-    n = max(int(n_checks), 1)
-    d = np.zeros(3) if shift is None else np.asarray(shift, float)
-    used: set[int] = set()
-    out: list[Hypothesis] = []
-
-    def moved(X: np.ndarray) -> np.ndarray:
-        Y = np.array(X, float)
-        Y[:3, 3] += d
-        return Y
-
-    for h in sorted(previous, key=lambda x: -x.total):
-        P = moved(h.T)
-        j = next(
-            (
-                j
-                for j, (_s, Y) in enumerate(clusters)
-                if j not in used and _near_up_to_twin(Y, P, min_m, min_deg)
-            ),
-            -1,
-        )
-        side = None if h.twin_T is None else moved(h.twin_T)
-        if j < 0:
-            scores = (list(h.scores) + [0.0])[-n:]
-            if any(x > 0 for x in scores):
-                out.append(Hypothesis(P, scores, side))
-            continue
-        used.add(j)
-        score, Y = clusters[j]
-        out.append(Hypothesis(Y if side is None else _side(Y, side), (list(h.scores) + [score])[-n:], side))
-    for j, (score, Y) in enumerate(clusters):
-        if j not in used:
-            out.append(Hypothesis(Y, [0.0] * (n - 1) + [score]))
-    if twin_T is not None:
-        for h in out:
-            if h.scores[-1] > 0 and _near_up_to_twin(twin_T, h.T, min_m, min_deg):
-                contested = h.twin_T is not None and pose_difference(_side(h.T, h.twin_T), twin_T)[1] > 90.0
-                h.T = _side(h.T, twin_T)
-                h.twin_T = None if contested else h.T
-                break
-    for h in out:
-        if h.twin_T is not None:
-            h.twin_T = h.T = _side(h.T, h.twin_T)
-    out.sort(key=lambda x: -x.total)
-    return out
-
-
-def pick_accumulated(
-    hyps: list[Hypothesis], min_margin: float, min_checks: int = 2
-) -> tuple[Hypothesis | None, float]:
-    """The hypothesis whose accumulated score beats every other's by at least ``min_margin``, seen at
-    ``min_checks`` or more of the kept checks and in the latest one (None otherwise), and its margin
-    (the best's total minus the next best's; the best's total when alone)."""
-    if not hyps:
-        return None, 0.0
-    best = max(hyps, key=lambda h: h.total)
-    rival = max((h.total for h in hyps if h is not best), default=0.0)
-    margin = best.total - rival
-    ok = margin >= min_margin and best.seen >= max(int(min_checks), 1) and best.scores[-1] > 0
-    return (best if ok else None), margin
 
 
 def polish(
