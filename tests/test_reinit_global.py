@@ -90,6 +90,50 @@ def test_stage_emits_one_pose_per_divergence(cache: Path) -> None:
     assert not _pose(st.process("divergence", 99, chk)).valid
 
 
+def test_a_refused_search_says_why_once_until_a_pose_is_emitted(cache: Path) -> None:
+    st, f = _new_stage(cache)
+    logged: list[str] = []
+    st.context.log = logged.append
+    chk = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True)
+    empty = Image(np.zeros(f.mask.shape, np.uint8), "mono8")
+    full = Image(f.mask.astype(np.uint8) * 255, "mono8")
+    for t, mask in ((1, empty), (2, empty), (3, full), (4, empty)):
+        st.process("color", t, Image(f.color, "rgb8"))
+        st.process("depth", t, Image(f.depth, "32FC1"))
+        st.process("mask", t, mask)
+        assert _pose(st.process("divergence", t, chk)).valid == (t == 3)
+    refusals = [m for m in logged if "no pose" in m]
+    # the first refusal is said, the second (same reason) is not, and after the emitted pose it is again
+    assert len(refusals) == 2, logged
+    assert refusals[0].startswith("t=0.00 s: no pose: the best pose scores under min_score")
+
+
+@pytest.mark.parametrize("min_visible", [0.0, 0.6])
+def test_a_decided_pose_of_a_mostly_hidden_probe_needs_min_visible(cache: Path, min_visible: float) -> None:
+    from mlrecon.render.mesh import make_box
+
+    sc = TestScene()
+    vz = sc.probe.vertices[:, 2]
+    length = float(vz.max() - vz.min())
+    # a hand over the handle half: the head and its ridge show (the twin is decided), 45 % of the probe
+    sc.hand = make_box((0.10, 0.06, 0.45 * length), (0.0, 0.0, float(vz.min()) + 0.25 * length))
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.1, 0.2, 0.3])), np.random.default_rng(0))
+    p = {k: v.default for k, v in GlobalReinit.params.items()} | {"min_visible": min_visible}
+    logged: list[str] = []
+    st = GlobalReinit(p, StageContext("reinit", np.random.default_rng(0), cache_dir=cache, log=logged.append))
+    st.setup()
+    st.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
+    st.process("color", 1, Image(f.color, "rgb8"))
+    st.process("depth", 1, Image(f.depth, "32FC1"))
+    st.process("mask", 1, Image(f.mask.astype(np.uint8) * 255, "mono8"))
+    pose = _pose(st.process("divergence", 1, DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True)))
+    if min_visible == 0.0:
+        assert pose.valid and np.linalg.norm(pose.T[:3, 3] - f.T_C_P[:3, 3]) < 0.01
+    else:
+        assert not pose.valid and st.last_reason == "probe mostly hidden"
+        assert any("under min_visible" in m for m in logged)
+
+
 def test_twin_decided_by_depth_and_colour_where_the_mask_misses_the_ridge() -> None:
     # a colour segmenter tends to leave the probe's small, differently coloured parts (the default mesh's red
     # orientation ridge) out of its mask: the twin test must then still see the ridge in depth and colour
@@ -367,7 +411,11 @@ def test_an_undecided_twin_is_flagged_or_decided_by_the_last_trusted_pose(
     monkeypatch.setattr(reinit, "visible_fraction", lambda *a, **k: 0.9)
     pose, decided = flag(int(2e9))
     assert pose.valid and np.allclose(pose.T, T_true @ FLIP) and decided == 0.0
-    assert len(logged) == 1 and "twin undecided" in logged[0]
+    emitted = [m for m in logged if "pose emitted with" in m]
+    assert len(emitted) == 1 and "twin undecided" in emitted[0]
+    assert any(
+        "no pose: the 180-degree twin is undecided and under undecided_min_visible" in m for m in logged
+    )
     # the track from that pose: its prior keeps the next undecided search on the same twin, still flagged
     consistent(T_true @ FLIP)
     assert st.trusted is not None and st.trusted[2] is False

@@ -46,7 +46,7 @@ def test_a_jump_about_the_axis_is_rejected(tmp_path: Path) -> None:
     T0 = make_T(np.eye(3), np.array([0.0, 0.0, 0.5]))
     small = make_T(so3_exp(np.array([0.0, 0.0, np.radians(2.0)])), np.zeros(3))
     jump = make_T(so3_exp(np.array([0.0, 0.0, np.radians(40.0)])), np.zeros(3))
-    st = _stage(tmp_path)
+    st = _stage(tmp_path, speed_gate_after_frames=0)
     assert _scripted(st, T0, [small, small, jump, small]) == [True, True, False, True]
     assert st.rejected_steps == 1
     # after the rejection the tracker went on from the last accepted pose: 3 small steps in all
@@ -54,5 +54,18 @@ def test_a_jump_about_the_axis_is_rejected(tmp_path: Path) -> None:
     ang = np.degrees(np.arccos(np.clip((np.trace(st.tracker.T[:3, :3]) - 1) / 2, -1, 1)))
     assert np.isclose(ang, 6.0, atol=1e-6)
     # the limit is a speed: the same 40 degrees after 1/30 s pass at 1500 deg/s, and 0 switches it off
-    assert _scripted(_stage(tmp_path, max_rotation_speed_dps=1500.0), T0, [small, jump]) == [True, True]
-    assert _scripted(_stage(tmp_path, max_rotation_speed_dps=0.0), T0, [small, jump]) == [True, True]
+    fast = _stage(tmp_path, max_rotation_speed_dps=1500.0, speed_gate_after_frames=0)
+    assert _scripted(fast, T0, [small, jump]) == [True, True]
+    off = _stage(tmp_path, max_rotation_speed_dps=0.0, speed_gate_after_frames=0)
+    assert _scripted(off, T0, [small, jump]) == [True, True]
+
+
+def test_the_gate_waits_for_the_frames_after_a_reinitialisation(tmp_path: Path) -> None:
+    # a re-initialised pose is a few degrees off and the first frames turn it back fast: not a jump
+    T0 = make_T(np.eye(3), np.array([0.0, 0.0, 0.5]))
+    small = make_T(so3_exp(np.array([0.0, 0.0, np.radians(2.0)])), np.zeros(3))
+    jump = make_T(so3_exp(np.array([0.0, 0.0, np.radians(14.0)])), np.zeros(3))
+    st = _stage(tmp_path)  # speed_gate_after_frames 5
+    assert _scripted(st, T0, [jump, jump, small, small, jump, jump, small]) == [True] * 5 + [False, True]
+    # a new re-initialisation starts the count again
+    assert _scripted(st, T0, [small, jump]) == [True, True]

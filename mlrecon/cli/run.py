@@ -355,8 +355,15 @@ def _run(args: argparse.Namespace) -> int:
         if code == 0 and output is not None and input_path is not None:
             _print_truth_report(output, input_path, result.files)
         if output is not None:
-            print(f"mlrecon: look at it with `mlrecon view {output}` (Rerun), `mlrecon inspect {output}`,")
-            print("mlrecon: or open the .nrrd volume in 3D Slicer")
+            volumes = [f for fs in result.files.values() for f in fs if str(f).endswith((".nrrd", ".mha"))]
+            if volumes:
+                print(
+                    f"mlrecon: look at it with `mlrecon view {output}` (Rerun), `mlrecon inspect {output}`,"
+                )
+                print(f"mlrecon: or open {volumes[0]} in 3D Slicer")
+            else:
+                print(f"mlrecon: look at it with `mlrecon view {output}` (Rerun)", end="")
+                print(f" or `mlrecon inspect {output}`")
     return code
 
 

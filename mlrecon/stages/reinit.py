@@ -18,6 +18,17 @@ from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_
 from mlrecon.track.twin import FLIP, looks_half_turn_symmetric, twin_costs
 from mlrecon.track.view_model import cached_view_model
 
+# what a refusal reason of :meth:`GlobalReinit.search` means, for the log
+REFUSALS = {
+    "score": "the best pose scores under min_score",
+    "rival": "a different pose scores within min_margin of the best and the previous search does not agree",
+    "twin against the prior": "the frame decides the 180-degree twin against the last trusted pose",
+    "twin undecided": "the parts that tell the pose from its 180-degree twin are hidden",
+    "probe mostly hidden": "under min_visible of the best pose's rendered pixels are visible",
+    "twin undecided, probe mostly hidden": "the 180-degree twin is undecided and under undecided_min_visible "
+    "of the probe is visible",
+}
+
 
 def twin_decided(
     res: SearchResult,
@@ -135,6 +146,14 @@ class GlobalReinit(Stage):
         "n_inplane": Param(int, 12, "in-plane rotations per view", min=1),
         "n_candidates": Param(int, 96, "coarse hypotheses given a quick refinement", min=1),
         "n_refine": Param(int, 3, "hypotheses fully refined and render-scored", min=1),
+        "distinct_m": Param(
+            float,
+            0.0,
+            "the fully refined starts skip a candidate within this distance (m) and distinct_deg of one "
+            "already taken, up to a quarter turn about the probe axis (0: off)",
+            min=0.0,
+        ),
+        "distinct_deg": Param(float, 20.0, "see distinct_m (degrees)", min=0.0),
         "min_score": Param(float, 0.45, "lowest rendered score accepted", min=0.0, max=1.0),
         "min_margin": Param(
             float,
@@ -220,6 +239,14 @@ class GlobalReinit(Stage):
             "same), 'always', or 'never'",
             choices=("symmetric", "always", "never"),
         ),
+        "min_visible": Param(
+            float,
+            0.0,
+            "a pose whose twin the frame decides is emitted only if this fraction of its rendered pixels is "
+            "visible (0: any)",
+            min=0.0,
+            max=1.0,
+        ),
         "undecided_min_visible": Param(
             float,
             0.5,
@@ -285,6 +312,8 @@ class GlobalReinit(Stage):
         self.last_score = float("nan")
         self.last_result: SearchResult | None = None
         self.last_reason = ""
+        self.logged_refusals: set[str] = set()  # refusal reasons logged since the last emitted pose
+        self.t_search = 0  # the log time of the check being searched, ns
         self.previous: tuple[int, np.ndarray] | None = None  # the last search's best pose (score passed)
         self._frame: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (
             None  # the searched colour, depth, mask
@@ -323,7 +352,15 @@ class GlobalReinit(Stage):
         return self.confirm_run >= n_checks
 
     def _refuse(self, reason: str) -> Pose:
+        """A missing pose, with the search's reason. The log says each reason once until a pose is emitted
+        again (a probe hidden for a minute would otherwise log three lines a second)."""
         self.last_reason = reason
+        if reason not in self.logged_refusals:
+            self.logged_refusals.add(reason)
+            self.context.log(
+                f"t={self.t_search * 1e-9:.2f} s: no pose: {REFUSALS.get(reason, reason)} (score "
+                f"{self.last_score:.2f}); not logged again until a pose is emitted"
+            )
         return Pose.missing()
 
     def _emit(self, T: np.ndarray, decided: bool) -> Pose:
@@ -333,6 +370,7 @@ class GlobalReinit(Stage):
         under ``T``'s (the region term dragged by the hand lowers it: on the development scans the two
         polishes that turned a pose 5-9 degrees away from the truth lost 0.03-0.06)."""
         self.decided_now = decided
+        self.logged_refusals.clear()
         n = int(self.pv["polish_frames"])
         self.last_polished = False
         if n > 0 and self._frame is not None and self.K is not None:
@@ -356,6 +394,8 @@ class GlobalReinit(Stage):
         return Pose(T)
 
     def search(self, t: int) -> Pose:
+        self.t_search = t
+        self.last_score = float("nan")
         m, c, d = self.masks.get(t), self.colors.get(t), self.depths.get(t)
         if self.K is None or not isinstance(m, Image) or not isinstance(d, Image):
             return Pose.missing()
@@ -372,6 +412,8 @@ class GlobalReinit(Stage):
             n_inplane=int(self.pv["n_inplane"]),
             n_candidates=int(self.pv["n_candidates"]),
             n_refine=int(self.pv["n_refine"]),
+            distinct_m=float(self.pv["distinct_m"]),
+            distinct_deg=float(self.pv["distinct_deg"]),
             d_min=float(self.pv["d_min"]),
             d_max=float(self.pv["d_max"]),
             axis_shifts=tuple(float(a) for a in self.pv["axis_shifts"]),
@@ -408,6 +450,9 @@ class GlobalReinit(Stage):
         if not self.symmetric and twin_decided(res, min_margin, min_px, voter_px, single_px):
             if keep is False and prior_decided:
                 return self._refuse("twin against the prior")
+            floor = float(self.pv["min_visible"])
+            if floor > 0 and visible_fraction(self.mesh, T, np.asarray(d.data, np.float64), self.K) < floor:
+                return self._refuse("probe mostly hidden")
             return self._emit(T, True)
         if keep is None:
             mode = str(self.pv["emit_undecided"])

@@ -237,6 +237,13 @@ class ICGTrackStage(TrackerStage):
             "the tracker stays at the last pose (0 = no limit)",
             min=0.0,
         ),
+        "speed_gate_after_frames": Param(
+            int,
+            5,
+            "the rotation-speed gate applies from this many tracked frames after a re-initialisation on "
+            "(its pose is a few degrees off, and the first frames turn it back faster than a hand turns)",
+            min=0,
+        ),
         "attached_surface": Param(
             bool,
             True,
@@ -309,6 +316,7 @@ class ICGTrackStage(TrackerStage):
         self.tracker: ICGTracker | None = None
         self.last_tracked_t: int | None = None
         self.rejected_steps = 0
+        self.frames_since_reset = 0  # valid frames tracked since the last re-initialisation
         self.sigma_deg = float("nan")
 
     def _ensure(self) -> ICGTracker:
@@ -333,7 +341,9 @@ class ICGTrackStage(TrackerStage):
         if not res.valid:
             return Pose.missing()
         max_speed = float(self.pv["max_rotation_speed_dps"])
-        if max_speed > 0 and T_prev is not None and self.last_tracked_t is not None:
+        settled = self.frames_since_reset >= int(self.pv["speed_gate_after_frames"])
+        self.frames_since_reset += 1
+        if max_speed > 0 and settled and T_prev is not None and self.last_tracked_t is not None:
             # a hand-held probe does not turn by tens of degrees between two frames: such a step is the
             # tracker jumping (typically about the probe's weakly constrained long axis), not the probe
             dt = max((t - self.last_tracked_t) * 1e-9, 1e-3)
@@ -358,6 +368,7 @@ class ICGTrackStage(TrackerStage):
             return
         self._ensure().reset(T, color, depth)
         self.last_tracked_t = None
+        self.frames_since_reset = 0
 
     def stop_tracking(self) -> None:
         if self.tracker is not None:

@@ -31,7 +31,7 @@ import dataclasses
 import numpy as np
 from scipy import ndimage
 
-from mlrecon.geometry.transforms import make_T, pose_difference, so3_exp
+from mlrecon.geometry.transforms import make_T, pose_difference, rotation_angle, so3_exp
 from mlrecon.render.mesh import Mesh
 from mlrecon.render.rasterizer import render
 from mlrecon.track.divergence import backproject_mask
@@ -237,6 +237,18 @@ def rival_score(
     return out
 
 
+def _same_start(A: np.ndarray, B: np.ndarray, max_m: float, max_deg: float) -> bool:
+    """Whether poses ``A`` and ``B`` (4, 4) are one start of the full refinement: within ``max_m`` metres
+    and, up to a quarter turn about z of {P}, ``max_deg`` degrees."""
+    if np.linalg.norm(A[:3, 3] - B[:3, 3]) > max_m:
+        return False
+    D = A[:3, :3].T @ B[:3, :3]
+    for k in range(4):
+        if np.degrees(rotation_angle(D @ so3_exp(np.array([0.0, 0.0, k * np.pi / 2])))) <= max_deg:
+            return True
+    return False
+
+
 def global_search(
     vm: ViewModel,
     mesh: Mesh,
@@ -264,6 +276,8 @@ def global_search(
     twin_voters: int = 5,
     vote_m: float = 0.015,
     vote_deg: float = 20.0,
+    distinct_m: float = 0.0,
+    distinct_deg: float = 20.0,
 ) -> SearchResult:
     """Find the object's pose from its segmentation and the depth (see the module docstring).
 
@@ -315,6 +329,11 @@ def global_search(
     twin_voters : int
         The twin test is run at this many of the best refined poses within ``vote_m`` metres and
         ``vote_deg`` degrees of the best pose or its twin (1: at the best pose only, the older rule).
+    distinct_m, distinct_deg : float
+        With ``distinct_m`` > 0, the ``n_refine`` starts of each list skip a quick-refined candidate within
+        ``distinct_m`` metres and ``distinct_deg`` degrees of a start already taken, up to a quarter turn
+        about the probe axis (those turns are refined from every start anyway): the best few after the
+        quick refinement are often one basin, and the truth's is then never fully refined.
     refine_region : bool
         Use the tracker's region (colour contour) term in the full refinement too. Off by default: with
         the hand over much of the probe it drags even the true pose away (on the development scans, three
@@ -408,7 +427,14 @@ def global_search(
             cost = cost_of(T[None, :3, :3], T[None, :3, 3], np.array([i]), tolerant, vm)[0]
             refined.append((float(cost), T))
         refined.sort(key=lambda x: x[0])
-        starts += [T for _, T in refined[:n_refine]]
+        picked: list[np.ndarray] = []
+        for _, T in refined:
+            if len(picked) >= n_refine:
+                break
+            if distinct_m > 0 and any(_same_start(T, X, distinct_m, distinct_deg) for X in picked + starts):
+                continue
+            picked.append(T)
+        starts += picked
     # stage 3: full refinement and a rendered score of the best few
     cfg = ICGConfig(
         use_region=refine_region and color is not None, min_valid_fraction=0.0, min_valid_points=0
