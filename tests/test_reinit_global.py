@@ -237,7 +237,8 @@ def test_stage_rejects_an_ambiguous_search(cache: Path, monkeypatch: pytest.Monk
     import mlrecon.stages.reinit as reinit
     from mlrecon.track.global_search import SearchResult
 
-    p = {k: v.default for k, v in GlobalReinit.params.items()}
+    # the score and rival rules alone (the scripted pose renders nothing, so no visibility floor)
+    p = {k: v.default for k, v in GlobalReinit.params.items()} | {"min_visible": 0.0}
     st = GlobalReinit(p, StageContext("reinit", np.random.default_rng(0), cache_dir=cache))
     st.setup()
     st.process("calibration", 0, CameraInfo(np.diag([500.0, 500.0, 1.0]), 64, 48))

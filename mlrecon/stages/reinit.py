@@ -88,7 +88,10 @@ class GlobalReinit(Stage):
     probe's pose from the current mask and RGB-D frame: hypotheses over the view sphere x in-plane rotations,
     translation from the masked depth, a short ICG refinement and a rendered mask/depth score. Emits exactly
     one pose per diverged check at the check's log time: the best pose, or missing when the search is not
-    sure (score under ``min_score``, a rival within ``min_margin``, or the 180-degree twin undecided).
+    sure (score under ``min_score``, a rival within ``min_margin``, the 180-degree twin undecided, or under
+    ``min_visible`` of the best pose's rendered probe visible: with the hand over three quarters of the
+    probe the rendered scores of poses a quarter turn apart are within a few hundredths). The log says
+    why a search gave no pose, each reason once until a pose is emitted.
 
     Where the tracker's raw poses are wired (optional ``pose`` port, ``/probe/pose/raw``), the raw pose at
     the last consistent check, once ``prior_min_checks`` checks in a row since the last divergence were
@@ -241,7 +244,7 @@ class GlobalReinit(Stage):
         ),
         "min_visible": Param(
             float,
-            0.0,
+            0.35,
             "a pose whose twin the frame decides is emitted only if this fraction of its rendered pixels is "
             "visible (0: any)",
             min=0.0,
