@@ -271,3 +271,35 @@ def test_region_lines_across_a_finger_are_dropped(probe_vm) -> None:  # type: ig
     mean_d, ok_d, crosses_d = result[True]
     assert not np.any(ok_d & crosses_d)
     assert abs(np.median(mean_d[ok_d])) < 0.5 and np.sum(ok_d) > 0.5 * np.sum(ok)
+
+
+def test_contour_points_from_a_finer_rendering_lie_nearer_the_silhouette(tmp_path: Path) -> None:
+    """The view model's contour points are as exact as the pixel of the rendering they are sampled from;
+    ``contour_refined_view_model`` takes them from a finer one (and keeps the surface points)."""
+    from mlrecon.render.mesh import make_linear_probe
+    from mlrecon.render.rasterizer import render
+    from mlrecon.stages.track import contour_refined_view_model
+    from mlrecon.track.view_model import view_pose
+
+    mesh = make_linear_probe()
+    coarse = contour_refined_view_model(mesh, tmp_path, 8, 200, 240)
+    fine = contour_refined_view_model(mesh, tmp_path, 8, 200, 480)
+    assert np.array_equal(fine.surface_points, coarse.surface_points)
+    assert np.array_equal(fine.directions, coarse.directions)
+    # each view's silhouette at 6 times the coarse resolution, seen from that view's own camera
+    size = 1440
+    f = 0.8 * size * 0.5 / float(np.linalg.norm(coarse.bbox_dims))
+    K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
+    err = {240: [], 480: []}
+    for i, d in enumerate(coarse.directions):
+        T = view_pose(d, coarse.center, 0.5)
+        m = render(mesh, T, K, size, size).mask
+        # distance of each pixel to the silhouette's edge, pixels
+        dist = np.where(m, ndimage.distance_transform_edt(m), ndimage.distance_transform_edt(~m)) - 0.5
+        for res, vm in ((240, coarse), (480, fine)):
+            p = vm.contour_points[i] @ T[:3, :3].T + T[:3, 3]
+            uv = np.rint(p[:, :2] / p[:, 2:] * f + (size - 1) / 2).astype(int)
+            err[res].append(dist[uv[:, 1], uv[:, 0]] / f * 0.5 * 1e3)  # mm at the virtual camera's distance
+    e240, e480 = np.mean(np.concatenate(err[240])), np.mean(np.concatenate(err[480]))
+    assert e480 < 0.6 * e240  # about 0.11 against 0.22 mm
+    assert e480 < 0.15
