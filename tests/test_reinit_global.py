@@ -134,6 +134,24 @@ def test_a_decided_pose_of_a_mostly_hidden_probe_needs_min_visible(cache: Path, 
         assert any("under min_visible" in m for m in logged)
 
 
+def test_distinct_starts_are_equal_up_to_a_quarter_turn_about_the_axis() -> None:
+    from mlrecon.geometry.transforms import make_T, so3_exp
+    from mlrecon.track.global_search import _same_start
+
+    A = make_T(so3_exp(np.array([0.3, -0.2, 0.1])), np.array([0.0, 0.05, 0.6]))
+
+    def turned(axis: np.ndarray, deg: float, shift: float = 0.0) -> np.ndarray:
+        return A @ make_T(so3_exp(np.radians(deg) * axis), np.array([shift, 0.0, 0.0]))
+
+    z, x = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
+    # a quarter or half turn about the probe axis is refined from every start anyway: the same start
+    assert all(_same_start(A, turned(z, a), 0.01, 20.0) for a in (90.0, 180.0, 270.0, 95.0))
+    # tilted, or moved, it is another start
+    assert not _same_start(A, turned(x, 30.0), 0.01, 20.0)
+    assert not _same_start(A, turned(z, 45.0), 0.01, 20.0)
+    assert not _same_start(A, turned(z, 0.0, shift=0.02), 0.01, 20.0)
+
+
 def test_twin_decided_by_depth_and_colour_where_the_mask_misses_the_ridge() -> None:
     # a colour segmenter tends to leave the probe's small, differently coloured parts (the default mesh's red
     # orientation ridge) out of its mask: the twin test must then still see the ridge in depth and colour
