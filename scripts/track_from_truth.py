@@ -40,6 +40,7 @@ from mlrecon.track.icg import (
     projection_jacobian,
 )
 from mlrecon.track.projection import project
+from mlrecon.track.view_model import cached_view_model
 
 CACHE = Path(".mlrecon-cache")
 
@@ -50,6 +51,7 @@ def stage_config(**over: Any) -> ICGConfig:
         n_passes=4,
         n_iterations=2,
         use_region=True,
+        region_scales_px=(2.0, 2.0, 1.0, 1.0),
         depth_sigma_m=0.002,
         occlusion_m=0.01,
         min_valid_fraction=0.3,
@@ -73,6 +75,11 @@ def view_model(n_views: int = 0) -> Any:
     view model before session 7)."""
     n = n_views or int(os.environ.get("N_VIEWS", "500"))
     size = int(os.environ.get("VM_CONTOUR_SIZE", "480"))
+    if "VM_SEED" in os.environ:  # another draw of the 240-pixel model's points (a null comparison)
+        seed = int(os.environ["VM_SEED"])
+        return cached_view_model(
+            make_linear_probe(), CACHE, n_views=n, n_surface=200, n_contour=200, seed=seed
+        )
     return contour_refined_view_model(make_linear_probe(), CACHE, n, 200, size)
 
 

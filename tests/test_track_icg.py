@@ -303,3 +303,18 @@ def test_contour_points_from_a_finer_rendering_lie_nearer_the_silhouette(tmp_pat
     e240, e480 = np.mean(np.concatenate(err[240])), np.mean(np.concatenate(err[480]))
     assert e480 < 0.6 * e240  # about 0.11 against 0.22 mm
     assert e480 < 0.15
+
+
+def test_the_stage_caps_the_region_terms_line_spacing(tmp_path: Path) -> None:
+    """``track.icg``'s ``region_max_scale_px`` caps the passes' sample spacings (4, 2, 1, 1 px)."""
+    from mlrecon.runtime.stage import StageContext
+    from mlrecon.stages.track import ICGTrackStage
+
+    def cfg(**params: object) -> ICGConfig:
+        p = {k: v.default for k, v in ICGTrackStage.params.items()} | {"n_views": 20, "n_points": 20}
+        st = ICGTrackStage(p | params, StageContext("track", np.random.default_rng(0), cache_dir=tmp_path))
+        st.setup()
+        return st.cfg
+
+    assert cfg().region_scales_px == (2.0, 2.0, 1.0, 1.0)
+    assert cfg(region_max_scale_px=4.0).region_scales_px == ICGConfig().region_scales_px

@@ -237,6 +237,14 @@ class ICGTrackStage(TrackerStage):
         "n_passes": Param(int, 4, "correspondence passes per frame", min=1),
         "n_iterations": Param(int, 2, "Gauss-Newton iterations per pass", min=1),
         "use_region": Param(bool, True, "use the colour region term beside the depth term"),
+        "region_max_scale_px": Param(
+            float,
+            2.0,
+            "largest sample spacing of the region term's correspondence lines, pixels (the passes' spacings "
+            "are 4, 2, 1, 1 px, capped at this): at 4 px a line of 17 samples spans 64 px, across the whole "
+            "probe and the hand holding it, and one frame's coarse pass could turn a right pose by 8 degrees",
+            min=0.5,
+        ),
         "depth_sigma_m": Param(float, 0.002, "depth measurement noise, metres", min=1e-5),
         "occlusion_m": Param(
             float, 0.01, "measurement this far in front of the model = occluder, m", min=0.0
@@ -330,6 +338,9 @@ class ICGTrackStage(TrackerStage):
             n_passes=int(self.pv["n_passes"]),
             n_iterations=int(self.pv["n_iterations"]),
             use_region=bool(self.pv["use_region"]),
+            region_scales_px=tuple(
+                min(float(x), float(self.pv["region_max_scale_px"])) for x in ICGConfig.region_scales_px
+            ),
             depth_sigma_m=float(self.pv["depth_sigma_m"]),
             occlusion_m=float(self.pv["occlusion_m"]),
             min_valid_fraction=float(self.pv["min_valid_fraction"]),
