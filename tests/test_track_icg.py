@@ -278,7 +278,8 @@ def test_contour_points_from_a_finer_rendering_lie_nearer_the_silhouette(tmp_pat
     ``contour_refined_view_model`` takes them from a finer one (and keeps the surface points)."""
     from mlrecon.render.mesh import make_linear_probe
     from mlrecon.render.rasterizer import render
-    from mlrecon.track.view_model import contour_refined_view_model, view_pose
+    from mlrecon.stages.track import contour_refined_view_model
+    from mlrecon.track.view_model import view_pose
 
     mesh = make_linear_probe()
     coarse = contour_refined_view_model(mesh, tmp_path, 8, 200, 240)

@@ -16,7 +16,7 @@ from mlrecon.stages.detect import TWIN_REASON
 from mlrecon.track.global_search import SearchResult, global_search, polish, render_score, rival_score
 from mlrecon.track.probe_model import TimeBuffer, param_values, probe_mesh_from_context
 from mlrecon.track.twin import FLIP, looks_half_turn_symmetric, twin_costs
-from mlrecon.track.view_model import contour_refined_view_model
+from mlrecon.track.view_model import cached_view_model
 
 # what a refusal reason of :meth:`GlobalReinit.search` means, for the log
 REFUSALS = {
@@ -149,13 +149,6 @@ class GlobalReinit(Stage):
         "n_inplane": Param(int, 12, "in-plane rotations per view", min=1),
         "n_candidates": Param(int, 96, "coarse hypotheses given a quick refinement", min=1),
         "n_refine": Param(int, 3, "hypotheses fully refined and render-scored", min=1),
-        "contour_image_size": Param(
-            int,
-            480,
-            "side of the virtual image the view model's contour points are sampled from, pixels (as "
-            "track.icg's; the surface points come from the default 240)",
-            min=64,
-        ),
         "distinct_m": Param(
             float,
             0.0,
@@ -298,8 +291,8 @@ class GlobalReinit(Stage):
     def setup(self) -> None:
         self.mesh = probe_mesh_from_context(self.context)
         n = int(self.pv["n_points"])
-        self.vm = contour_refined_view_model(
-            self.mesh, self.context.cache_dir, int(self.pv["n_views"]), n, int(self.pv["contour_image_size"])
+        self.vm = cached_view_model(
+            self.mesh, self.context.cache_dir, n_views=int(self.pv["n_views"]), n_surface=n, n_contour=n
         )
         self.symmetric, geo, col = looks_half_turn_symmetric(self.mesh)
         if self.symmetric:

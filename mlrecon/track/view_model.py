@@ -223,32 +223,3 @@ def cached_view_model(mesh: Mesh, cache_dir: Path, **params: int | float) -> Vie
     except OSError:
         pass
     return vm
-
-
-def contour_refined_view_model(
-    mesh: Mesh, cache_dir: Path, n_views: int, n_points: int, contour_image_size: int
-) -> ViewModel:
-    """The view model of ``mesh`` whose contour points come from renderings of ``contour_image_size``
-    pixels (and its surface points from the default 240, cached like :func:`cached_view_model`).
-
-    Both are drawn on the same Fibonacci lattice of ``n_views`` directions, so view ``i`` of one is view
-    ``i`` of the other. The contour points of a 240-pixel rendering lie within about half a virtual pixel
-    (0.4 mm) of the silhouette, and that error stays the same as long as the tracker picks the same view:
-    on development linear seed 321 the region term's step at the true pose was +0.9 deg about the probe's
-    axis from the model's contour alone (its own rendered silhouette as the colour evidence), +0.1 deg
-    with 480 pixels. The surface points stay at 240: sampled at 480, more of them lie at grazing angles
-    (the flatness test is per pixel), where the depth has holes."""
-    vm = cached_view_model(mesh, cache_dir, n_views=n_views, n_surface=n_points, n_contour=n_points)
-    if contour_image_size == 240:
-        return vm
-    vc = cached_view_model(
-        mesh,
-        cache_dir,
-        n_views=n_views,
-        n_surface=n_points,
-        n_contour=n_points,
-        image_size=contour_image_size,
-    )
-    return dataclasses.replace(
-        vm, contour_points=vc.contour_points, contour_normals=vc.contour_normals, key=f"{vm.key}+{vc.key}"
-    )
