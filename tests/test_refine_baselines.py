@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -107,3 +109,16 @@ def test_kalman_follows_constant_velocity_without_lag() -> None:
 def test_window_must_be_odd() -> None:
     with pytest.raises(ValueError, match="odd"):
         mean_filter(_const(), np.ones(N, bool), 4)
+
+
+@pytest.mark.parametrize("name", FILTERS)
+def test_a_gap_longer_than_the_window_warns_of_nothing_and_stays_missing(name: str) -> None:
+    T = _const()
+    valid = np.ones(N, bool)
+    valid[30:80] = False  # 50 frames: windows of 15 inside the gap hold no valid pose
+    T[~valid] = np.eye(4) * 2
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = FILTERS[name](T, valid)
+    np.testing.assert_array_equal(out[~valid], T[~valid])
+    np.testing.assert_allclose(out[valid], T[valid], atol=1e-12)

@@ -122,7 +122,10 @@ def median_filter(T: np.ndarray, valid: np.ndarray, window: int = 15) -> np.ndar
     of the rotations. Shapes as :func:`mean_filter`."""
 
     def median(Tw: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        p = np.nanmedian(np.where(w[..., None] > 0, Tw[..., :3, 3], np.nan), axis=1)
+        # windows without a valid pose (those of missing frames, which are not filtered) give zeros
+        has = (w > 0).any(-1)
+        p = np.zeros(Tw.shape[:1] + (3,))
+        p[has] = np.nanmedian(np.where(w[has, :, None] > 0, Tw[has, :, :3, 3], np.nan), axis=1)
         return chordal_median(Tw[..., :3, :3], w), p
 
     return _window_filter(T, valid, window, median)
