@@ -69,3 +69,16 @@ def test_the_gate_waits_for_the_frames_after_a_reinitialisation(tmp_path: Path) 
     assert _scripted(st, T0, [jump, jump, small, small, jump, jump, small]) == [True] * 5 + [False, True]
     # a new re-initialisation starts the count again
     assert _scripted(st, T0, [small, jump]) == [True, True]
+
+
+def test_the_stage_passes_the_attached_surface_seed_to_the_tracker(tmp_path: Path) -> None:
+    """``attached_seed_votes`` reaches the tracker: 0 seeds nothing at a reset with depth."""
+    for votes in (0.0, 8.0):
+        st = _stage(tmp_path, attached_seed_votes=votes)
+        tr = st._ensure()
+        assert tr.cfg.attached_seed_votes == votes
+        assert tr.attached is not None
+        # a plane 3 cm behind the face, which the handle (towards the camera) passes through
+        depth = np.full((120, 160), 0.32, np.float32)
+        tr.reset(make_T(np.eye(3), np.array([0.0, 0.0, 0.35])), None, depth)
+        assert (tr.attached.weight.sum() > 0) == (votes > 0)

@@ -303,6 +303,13 @@ class ICGTrackStage(TrackerStage):
         "attached_settle_s": Param(
             float, 0.0, "learn the attached surface only this long after a (re-)initialisation, s", min=0.0
         ),
+        "attached_seed_votes": Param(
+            float,
+            8.0,
+            "votes the attached surface gets from the frame of a (re-)initialisation, as if seen in that "
+            "many frames (0: learn from later frames only)",
+            min=0.0,
+        ),
         "attached_half_life_s": Param(
             float,
             2.0,
@@ -359,6 +366,7 @@ class ICGTrackStage(TrackerStage):
             attached=bool(self.pv["attached_surface"]),
             attached_sigma_m=float(self.pv["attached_sigma_m"]),
             attached_settle_s=float(self.pv["attached_settle_s"]),
+            attached_seed_votes=float(self.pv["attached_seed_votes"]),
             attached_half_life_s=float(self.pv["attached_half_life_s"]),
             attached_conflict_sigmas=float(self.pv["attached_conflict_sigmas"]),
             attached_conflict_frames=int(self.pv["attached_conflict_frames"]),
