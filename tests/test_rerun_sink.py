@@ -110,8 +110,8 @@ def test_every_channel_has_its_entity_and_archetype(tmp_path: Path) -> None:
     # the pinhole carries K
     kk = np.array(cols["/camera"]["Pinhole:image_from_camera"][0]).reshape(3, 3).T  # stored column-major
     np.testing.assert_allclose(kk, K)
-    # the invalid tracked pose is a recursive clear at its log time
-    assert np.ravel(cols["/probe/pose/tracked"]["Clear:is_recursive"]).tolist() == [True]
+    # the invalid tracked pose is a flat clear at its log time (Rerun deprecates recursive ones)
+    assert np.ravel(cols["/probe/pose/tracked"]["Clear:is_recursive"]).tolist() == [False]
     # the volume cloud holds the one non-zero voxel at origin + index * spacing
     pts = np.array(cols["/volume"]["Points3D:positions"][0])
     np.testing.assert_allclose(pts, [[0.003, 0.002, 0.301]], atol=1e-7)
@@ -220,6 +220,9 @@ def test_probe_mesh_is_drawn_at_each_pose_and_hidden_while_missing(tmp_path: Pat
     colors = np.array(tracked["Mesh3D:vertex_colors"][0], dtype=np.uint64)
     assert len(np.unique(colors)) > 1  # the parts keep their colours (shell, lens, cable, ridge)
     assert len(cols["/probe/pose/refined/probe"]["Mesh3D:vertex_positions"]) == 1
+    # the gap clears the mesh entity itself (one flat clear), not through a recursive clear of the pose
+    assert np.ravel(tracked["Clear:is_recursive"]).tolist() == [False]
+    assert "Clear:is_recursive" not in cols["/probe/pose/refined/probe"]  # refined had no gap
 
 
 def test_view_draws_the_probe_mesh_the_simulated_recording_names(tmp_path: Path) -> None:

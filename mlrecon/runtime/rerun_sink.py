@@ -19,7 +19,8 @@ CameraInfo                             ``Pinhole`` on the channel's parent entit
                                        -> ``camera``), so ``camera/color`` and ``camera/depth`` project
 Pose (T_C_P)                           ``Transform3D`` (parent = camera = world root) + ``TransformAxes3D``,
                                        and the probe mesh (if given) as ``Mesh3D`` at ``<pose>/probe``;
-                                       an invalid pose logs ``Clear(recursive=True)`` (hidden)
+                                       an invalid pose logs a flat ``Clear`` on it and on what is
+                                       drawn under it (hidden)
 Transform                              ``Transform3D``
 Calibration                            ``Scalars`` of ``lag_s`` and ``error_m`` under the channel entity,
                                        matrix as ``TextDocument``; remembered for the ultrasound quad
@@ -224,6 +225,8 @@ class RerunSink:
     ) -> None:
         self._probe_mesh = probe_mesh3d(probe_mesh) if probe_mesh is not None else None
         self._mesh_shown: dict[str, bool] = {}
+        # entities drawn under each pose entity (the mesh, the US plane), cleared with it while it is missing
+        self._pose_children: dict[str, set[str]] = {}
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
         # Rerun's automatic "log_time" timeline is the wall clock of the log call; ours is the message time.
         self.rec.set_log_time_enabled(False)
@@ -323,6 +326,7 @@ class RerunSink:
         if correction is not None:
             pos = transform_points(correction, pos.astype(float)).astype(np.float32)
         grey = data if data.dtype == np.uint8 else np.clip(data, 0, 255).astype(np.uint8)
+        self._pose_children.setdefault(self._pose_entity, set()).add(f"{self._pose_entity}/us_plane")
         self.rec.log(
             f"{self._pose_entity}/us_plane",
             rr.Mesh3D(
@@ -366,14 +370,17 @@ class RerunSink:
         hist.append((self._now, np.asarray(p.T, float) if p.valid else None))
         if not p.valid:
             self._pose_valid[ent] = False
-            self._mesh_shown[ent] = False  # the recursive clear hides the mesh too
-            self.rec.log(ent, rr.Clear(recursive=True))
+            self._mesh_shown[ent] = False  # the clear hides the mesh too
+            # one flat clear per entity (Rerun deprecates recursive clears)
+            for path in (ent, *sorted(self._pose_children.get(ent, ()))):
+                self.rec.log(path, rr.Clear(recursive=False))
             return
         self._pose_valid[ent] = True
         T = np.asarray(p.T, float)
         self.rec.log(ent, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]), rr.TransformAxes3D(0.03))
         if self._probe_mesh is not None and not self._mesh_shown.get(ent):
             # logged again after each gap only: the child entity follows the pose's transform
+            self._pose_children.setdefault(ent, set()).add(f"{ent}/probe")
             self.rec.log(f"{ent}/probe", self._probe_mesh)
             self._mesh_shown[ent] = True
 
