@@ -276,3 +276,17 @@ def test_output_keeps_the_inputs_metadata(tmp_path: Path, capsys: pytest.Capture
     meta = read_metadata(out)
     assert meta["scene"] == {"mode": "linear", "seed": "7"}
     assert meta["mlrecon.run"]["input"] == str(rec)
+
+
+def test_the_volume_report_names_each_structure_apart() -> None:
+    """Two lesions of one label class are told apart by their component number, as the bench names them."""
+    from mlrecon.cli.run_report import format_volume_report
+
+    rows = [
+        {"name": "lesion", "component": c, "dice": d, "asd_mm": 0.3, "hausdorff95_mm": 1.0}
+        for c, d in ((1, 0.9), (3, 0.8))
+    ]
+    lines = format_volume_report(rows)
+    assert "lesion1 " in lines[1] and "0.90" in lines[1]
+    assert "lesion3 " in lines[2] and "0.80" in lines[2]
+    assert "no structure" in format_volume_report([])[0]

@@ -99,8 +99,9 @@ def format_volume_report(rows: list[dict[str, Any]]) -> list[str]:
         return ["mlrecon: volume vs truth labels: no structure was covered well enough to score"]
     lines = ["mlrecon: volume vs truth labels (per structure):"]
     for r in rows:
+        name = f"{r['name']}{r['component']}"  # lesion1, lesion3: the bench's names for them
         lines.append(
-            f"mlrecon:   {r['name']:<10s} Dice {r['dice']:.2f}  ASD {r['asd_mm']:.2f} mm  "
+            f"mlrecon:   {name:<10s} Dice {r['dice']:.2f}  ASD {r['asd_mm']:.2f} mm  "
             f"HD95 {r['hausdorff95_mm']:.2f} mm"
         )
     return lines
