@@ -105,7 +105,29 @@ def test_a_refused_search_says_why_once_until_a_pose_is_emitted(cache: Path) -> 
     refusals = [m for m in logged if "no pose" in m]
     # the first refusal is said, the second (same reason) is not, and after the emitted pose it is again
     assert len(refusals) == 2, logged
-    assert refusals[0].startswith("t=0.00 s: no pose: the best pose scores under min_score")
+    assert refusals[0].startswith("t=0.00 s: no pose: the mask has too few pixels with valid depth to search")
+
+
+def test_a_refusal_is_said_again_once_the_track_was_seen_right(cache: Path) -> None:
+    """Tracking can come back without a pose of ours (track.foundationpose registers itself again): a
+    consistent check on a valid raw pose lets the next refusal of the same reason be logged again."""
+    st, f = _new_stage(cache)
+    logged: list[str] = []
+    st.context.log = logged.append
+    diverged = DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True)
+    consistent = DivergenceCheck(np.zeros(3), np.zeros(3), 0.01, 0.1, False)
+    empty = Image(np.zeros(f.mask.shape, np.uint8), "mono8")
+    for t in (1, 2, 4):
+        st.process("color", t, Image(f.color, "rgb8"))
+        st.process("depth", t, Image(f.depth, "32FC1"))
+        st.process("mask", t, empty)
+    st.process("divergence", 1, diverged)
+    st.process("divergence", 2, diverged)
+    assert sum("no pose" in m for m in logged) == 1
+    st.process("pose", 3, Pose(f.T_C_P))
+    st.process("divergence", 3, consistent)
+    st.process("divergence", 4, diverged)
+    assert sum("no pose" in m for m in logged) == 2, logged
 
 
 @pytest.mark.parametrize("min_visible", [0.0, 0.6])
@@ -131,7 +153,7 @@ def test_a_decided_pose_of_a_mostly_hidden_probe_needs_min_visible(cache: Path, 
         assert pose.valid and np.linalg.norm(pose.T[:3, 3] - f.T_C_P[:3, 3]) < 0.01
     else:
         assert not pose.valid and st.last_reason == "probe mostly hidden"
-        assert any("under min_visible" in m for m in logged)
+        assert any("(min_visible)" in m and "% visible" in m for m in logged), logged
 
 
 def test_distinct_starts_are_equal_up_to_a_quarter_turn_about_the_axis() -> None:

@@ -21,10 +21,13 @@ from mlrecon.track.view_model import cached_view_model
 # what a refusal reason of :meth:`GlobalReinit.search` means, for the log
 REFUSALS = {
     "score": "the best pose scores under min_score",
+    "no search": "the mask has too few pixels with valid depth to search",
+    "twin by the prior scores low": "the twin the last trusted pose asks for scores under min_score",
     "rival": "a different pose scores within min_margin of the best and the previous search does not agree",
     "twin against the prior": "the frame decides the 180-degree twin against the last trusted pose",
-    "twin undecided": "the parts that tell the pose from its 180-degree twin are hidden",
-    "probe mostly hidden": "under min_visible of the best pose's rendered pixels are visible",
+    "twin undecided": "the frame does not decide the 180-degree twin (the parts that tell it hidden, or "
+    "their costs too close)",
+    "probe mostly hidden": "too little of the best pose's rendered probe is visible (min_visible)",
     "twin undecided, probe mostly hidden": "the 180-degree twin is undecided and under undecided_min_visible "
     "of the probe is visible",
 }
@@ -88,10 +91,11 @@ class GlobalReinit(Stage):
     probe's pose from the current mask and RGB-D frame: hypotheses over the view sphere x in-plane rotations,
     translation from the masked depth, a short ICG refinement and a rendered mask/depth score. Emits exactly
     one pose per diverged check at the check's log time: the best pose, or missing when the search is not
-    sure (score under ``min_score``, a rival within ``min_margin``, the 180-degree twin undecided, or under
-    ``min_visible`` of the best pose's rendered probe visible: with the hand over three quarters of the
-    probe the rendered scores of poses a quarter turn apart are within a few hundredths). The log says
-    why a search gave no pose, each reason once until a pose is emitted.
+    sure (score under ``min_score``, a rival within ``min_margin``, the 180-degree twin undecided, or a
+    frame-decided pose with under ``min_visible`` of its rendered probe visible: with the hand over three
+    quarters of the probe the rendered scores of poses a quarter turn apart are within a few
+    hundredths). The log says why a search gave no pose, each reason once until a pose is emitted or a
+    consistent check sees the track right again.
 
     Where the tracker's raw poses are wired (optional ``pose`` port, ``/probe/pose/raw``), the raw pose at
     the last consistent check, once ``prior_min_checks`` checks in a row since the last divergence were
@@ -354,15 +358,17 @@ class GlobalReinit(Stage):
         self.confirm_run = self.confirm_run + 1 if won else 0
         return self.confirm_run >= n_checks
 
-    def _refuse(self, reason: str) -> Pose:
+    def _refuse(self, reason: str, detail: str = "") -> Pose:
         """A missing pose, with the search's reason. The log says each reason once until a pose is emitted
-        again (a probe hidden for a minute would otherwise log three lines a second)."""
+        or the track is seen right again (a probe hidden for a minute would otherwise log three lines a
+        second)."""
         self.last_reason = reason
         if reason not in self.logged_refusals:
             self.logged_refusals.add(reason)
+            extra = f", {detail}" if detail else ""
             self.context.log(
                 f"t={self.t_search * 1e-9:.2f} s: no pose: {REFUSALS.get(reason, reason)} (score "
-                f"{self.last_score:.2f}); not logged again until a pose is emitted"
+                f"{self.last_score:.2f}{extra}); not logged again until a pose is emitted"
             )
         return Pose.missing()
 
@@ -433,7 +439,7 @@ class GlobalReinit(Stage):
         self.last_reason = "accepted"
         if res.T is None or res.score < float(self.pv["min_score"]):
             self.previous = None
-            return self._refuse("score")
+            return self._refuse("no search" if res.T is None else "score")
         prev, self.previous = self.previous, (t, res.T)
         rival = res.rival_score  # a result without its refined poses keeps the search's own rival
         if res.tried:
@@ -454,8 +460,10 @@ class GlobalReinit(Stage):
             if keep is False and prior_decided:
                 return self._refuse("twin against the prior")
             floor = float(self.pv["min_visible"])
-            if floor > 0 and visible_fraction(self.mesh, T, np.asarray(d.data, np.float64), self.K) < floor:
-                return self._refuse("probe mostly hidden")
+            if floor > 0:
+                vis = visible_fraction(self.mesh, T, np.asarray(d.data, np.float64), self.K)
+                if vis < floor:
+                    return self._refuse("probe mostly hidden", f"{100 * vis:.0f} % visible")
             return self._emit(T, True)
         if keep is None:
             mode = str(self.pv["emit_undecided"])
@@ -483,7 +491,8 @@ class GlobalReinit(Stage):
                 color=c.data if isinstance(c, Image) else None,
             )[0]
             if score < float(self.pv["min_score"]):
-                return self._refuse("score")
+                self.last_score = score
+                return self._refuse("twin by the prior scores low")
         if not prior_decided:
             self.last_reason = "twin by an undecided prior: kept on the track's twin, flagged"
             return self._emit(T, False)
@@ -501,6 +510,7 @@ class GlobalReinit(Stage):
                 out: list[Out] = []
                 if payload.valid and isinstance(raw, Pose) and raw.valid:
                     self.consistent_run += 1
+                    self.logged_refusals.clear()  # tracking is back (perhaps without us): log anew
                     if not self.track_decided and self._confirm(t, np.asarray(raw.T, float)):
                         self.track_decided = True
                         self.context.log(f"t={t * 1e-9:.2f} s: the track's 180-degree twin is decided now")
