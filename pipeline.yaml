@@ -43,8 +43,8 @@ stages:
   - name: compound
     uses: compound.volume
     inputs: {image: /us/image, pose: /probe/pose/refined, calibration: /calibration/image_to_probe}
-    outputs: {volume: /volume}
+    outputs: {volume: /volume, coverage: /volume/coverage}   # coverage: hit counts, for scoring and QA
 
   - name: save-volume
     uses: sink.volume
-    inputs: {volume: /volume}
+    inputs: {volume: /volume, coverage: /volume/coverage}   # writes NAME.volume.nrrd and NAME.volume.coverage.nrrd

@@ -18,6 +18,7 @@ from test_scheduler import digests, make_recording
 
 from mlrecon.cli import main
 from mlrecon.cli.run import default_input, default_output
+from mlrecon.errors import UserError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -290,3 +291,37 @@ def test_the_volume_report_names_each_structure_apart() -> None:
     assert "lesion1 " in lines[1] and "0.90" in lines[1]
     assert "lesion3 " in lines[2] and "0.80" in lines[2]
     assert "no structure" in format_volume_report([])[0]
+
+
+def test_the_run_report_scores_structures_within_the_sweep_when_the_coverage_is_there(tmp_path: Path) -> None:
+    """A lesion the sweep covers half of: scored without a coverage volume (hole filling's extrapolation
+    counts as data), not scored with it (under 90 % of it was hit)."""
+    import numpy as np
+
+    from mlrecon.cli.run_report import format_volume_report, volume_report
+    from mlrecon.io import mcap_io
+    from mlrecon.io.volume_io import coverage_path, write_volume
+    from mlrecon.runtime.messages import Pose, Volume
+
+    n, s = 40, 0.0005
+    z, y, x = np.mgrid[:n, :n, :n]
+    lesion = (z - 20) ** 2 + (y - 20) ** 2 + (x - 20) ** 2 <= 36
+    labels = np.where(lesion, 2, 1).astype(np.uint8)
+    rec = tmp_path / "scan.mcap"
+    with mcap_io.Recorder(rec) as r:
+        r.write("/truth/phantom_pose", 0, Pose(np.eye(4)))
+    write_volume(tmp_path / "scan.labels.nrrd", Volume(labels, np.full(3, s), np.zeros(3)))
+    vol = tmp_path / "scan.volume.nrrd"
+    half = np.where(z <= 20, 3, 0).astype(np.uint16)  # frames pasted up to the lesion's middle
+    values = np.where(lesion, 40, 160).astype(np.uint8)
+    write_volume(vol, Volume(values, np.full(3, s), np.zeros(3)), coverage=half)
+
+    whole = volume_report(vol, rec)
+    assert whole is not None and len(whole) == 1 and whole[0]["dice"] > 0.8
+    assert volume_report(vol, rec, coverage_path(vol)) == []
+    assert "no structure" in format_volume_report([], within_sweep=True)[0]
+    assert "within the sweep" in format_volume_report(whole, within_sweep=True)[0]
+    # a coverage volume of another grid is refused with a sentence naming both files
+    write_volume(tmp_path / "other.nrrd", Volume(np.ones((4, 4, 4), np.uint8), np.full(3, s), np.zeros(3)))
+    with pytest.raises(UserError, match="does not match"):
+        volume_report(vol, rec, tmp_path / "other.nrrd")

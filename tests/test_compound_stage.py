@@ -44,10 +44,14 @@ def _feed(st, n_frames: int = 12, lag: float = 0.01, drop: int | None = None):
 def test_compound_stage_final_volume(tmp_path: Path) -> None:
     st, logs = _stage("compound.volume", tmp_path, hole_filling="none")
     outs = _feed(st)
-    assert len(outs) == 1
-    vol = outs[0].payload
+    assert [o.port for o in outs] == ["coverage", "volume"]
+    vol, cov = outs[1].payload, outs[0].payload
     assert vol.data.shape[0] == 12  # 12 frames, 0.5 mm apart along z
     np.testing.assert_array_equal(vol.data[:, 5, 5], 10 + 10 * np.arange(12))
+    # the coverage: uint16 hit counts on the same grid, non-zero exactly where a pixel landed
+    assert cov.data.dtype == np.uint16 and cov.data.shape == vol.data.shape
+    np.testing.assert_array_equal(cov.origin, vol.origin)
+    assert cov.data[:, 5, 5].min() >= 1
     assert not logs
 
 
@@ -69,6 +73,7 @@ def test_sink_writes_inside_allowed_folder_only(tmp_path: Path) -> None:
     sink.finish()
     r = read_volume(tmp_path / "v.nrrd")
     np.testing.assert_array_equal(r.data, vol.data)
+    assert sink.written_files() == [tmp_path / "v.nrrd"]  # no coverage arrived: none written
     with pytest.raises(StageConfigError, match="outside the allowed"):
         _stage("sink.volume", tmp_path, path="/etc/evil.nrrd")
 
@@ -80,3 +85,17 @@ def test_compound_stage_live_margin_grid(tmp_path: Path) -> None:
     final = outs[-1].payload
     np.testing.assert_allclose(final.origin, [-0.003, -0.003, -0.003], atol=1e-12)
     assert final.data.shape[0] == 13  # the first frame (z = 0) +- 3 mm; later frames beyond are cut
+
+
+def test_sink_writes_the_coverage_beside_the_volume(tmp_path: Path) -> None:
+    st, _ = _stage("compound.volume", tmp_path, hole_filling="none")
+    outs = {o.port: o.payload for o in _feed(st)}
+    sink, _ = _stage("sink.volume", tmp_path, path=str(tmp_path / "scan.volume.nrrd"))
+    sink.process("coverage", 0, outs["coverage"])
+    sink.process("volume", 0, outs["volume"])
+    sink.finish()
+    cov_path = tmp_path / "scan.volume.coverage.nrrd"
+    assert sink.written_files() == [tmp_path / "scan.volume.nrrd", cov_path]
+    cov = read_volume(cov_path)
+    np.testing.assert_array_equal(cov.data, outs["coverage"].data)
+    np.testing.assert_allclose(cov.spacing, outs["volume"].spacing)

@@ -360,7 +360,10 @@ def _run(args: argparse.Namespace) -> int:
                 print(
                     f"mlrecon: look at it with `mlrecon view {output}` (Rerun), `mlrecon inspect {output}`,"
                 )
-                print(f"mlrecon: or open {volumes[0]} in 3D Slicer")
+                covs = [v for v in volumes if ".coverage." in v]
+                main_vol = next((v for v in volumes if v not in covs), volumes[0])
+                hits = f" (hit counts: {covs[0]})" if covs else ""
+                print(f"mlrecon: or open {main_vol} in 3D Slicer{hits}")
             else:
                 print(f"mlrecon: look at it with `mlrecon view {output}` (Rerun)", end="")
                 print(f" or `mlrecon inspect {output}`")
@@ -370,13 +373,17 @@ def _run(args: argparse.Namespace) -> int:
 def _print_truth_report(output: Path, input_path: Path, files: dict[str, list[str]]) -> None:
     """On a recording with ground truth (simulated), print pose and reconstruction metrics."""
     from mlrecon.cli import run_report
+    from mlrecon.io.volume_io import coverage_path
 
     for line in run_report.format_pose_report(run_report.pose_report(output, input_path)):
         print(line)
     for stage_files in files.values():
         for f in stage_files:
             if f.endswith((".nrrd", ".mha")) and ".coverage." not in f:
-                rows = run_report.volume_report(Path(f), input_path)
+                vol = Path(f)
+                cov = coverage_path(vol)
+                coverage = cov if str(cov) in stage_files else None
+                rows = run_report.volume_report(vol, input_path, coverage)
                 if rows is not None:
-                    for line in run_report.format_volume_report(rows):
+                    for line in run_report.format_volume_report(rows, within_sweep=coverage is not None):
                         print(line)

@@ -76,12 +76,25 @@ def pose_report(output: Path, input_path: Path) -> dict[str, dict[str, Any]]:
     return report
 
 
-def volume_report(volume_file: Path, input_path: Path) -> list[dict[str, Any]] | None:
-    """Reconstruction metrics of a written volume against a simulated recording's truth labels."""
+def volume_report(
+    volume_file: Path, input_path: Path, coverage_file: Path | None = None
+) -> list[dict[str, Any]] | None:
+    """Reconstruction metrics of a written volume against a simulated recording's truth labels; with
+    ``coverage_file`` (the volume's hit counts) each structure is scored within the sweep only, so that a
+    lesion the probe passed over half is not counted as half missed."""
     from mlrecon.eval.volume import evaluate_simulated
     from mlrecon.io.volume_io import read_volume
 
-    metrics = evaluate_simulated(read_volume(volume_file), input_path)
+    volume = read_volume(volume_file)
+    coverage = None
+    if coverage_file is not None:
+        coverage = read_volume(coverage_file).data
+        if coverage.shape != volume.data.shape:
+            raise UserError(
+                f"{coverage_file}: coverage grid {coverage.shape} does not match the volume's "
+                f"{volume.data.shape} ({volume_file})"
+            )
+    metrics = evaluate_simulated(volume, input_path, coverage)
     return None if metrics is None else [m.as_dict() for m in metrics]
 
 
@@ -94,10 +107,11 @@ def format_pose_report(report: dict[str, dict[str, Any]]) -> list[str]:
     return lines
 
 
-def format_volume_report(rows: list[dict[str, Any]]) -> list[str]:
+def format_volume_report(rows: list[dict[str, Any]], within_sweep: bool = False) -> list[str]:
     if not rows:
         return ["mlrecon: volume vs truth labels: no structure was covered well enough to score"]
-    lines = ["mlrecon: volume vs truth labels (per structure):"]
+    where = ", within the sweep" if within_sweep else ""
+    lines = [f"mlrecon: volume vs truth labels (per structure{where}):"]
     for r in rows:
         name = f"{r['name']}{r['component']}"  # lesion1, lesion3: the bench's names for them
         lines.append(

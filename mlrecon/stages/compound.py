@@ -41,7 +41,12 @@ class CompoundVolume(Stage):
         "pose": InputPort(Pose, "probe pose T_C_P", queue=256),
         "calibration": InputPort(Calibration, "image-to-probe T_P_I and lag", optional=True),
     }
-    outputs = {"volume": OutputPort(Volume, "snapshots while compounding, then the final volume")}
+    outputs = {
+        "volume": OutputPort(Volume, "snapshots while compounding, then the final volume"),
+        "coverage": OutputPort(
+            Volume, "at the end: uint16 hit counts (pixels pasted per voxel, before hole filling)"
+        ),
+    }
     params = {
         "spacing_m": Param(float, 0.0005, "voxel size, m", min=1e-5, max=0.01),
         "interpolation": Param(
@@ -234,10 +239,15 @@ class CompoundVolume(Stage):
                 f"after being (re)gained), {self.used} compounded"
             )
         try:
-            values, _ = self.rec.finish()
+            values, hits = self.rec.finish()
         except UserError as e:
             raise StageConfigError(f"stage {self.name!r}: {e}") from None
-        return [Out("volume", self.last_t, self._volume(values))]
+        coverage = np.minimum(hits, np.iinfo(np.uint16).max).astype(np.uint16)
+        # the volume last, as before the coverage port existed (a consumer may take the last output)
+        return [
+            Out("coverage", self.last_t, self._volume(coverage)),
+            Out("volume", self.last_t, self._volume(values)),
+        ]
 
 
 @register_stage("sink.volume")
@@ -246,9 +256,19 @@ class VolumeSink(Stage):
 
     ``path`` empty: ``volume.nrrd`` in the folder of the output recording (the last allowed folder, where
     ``mlrecon run`` puts the recording), or beside ``settings.run.output`` when the runtime provides it.
+    With ``coverage`` wired, the last coverage (hit count) volume goes beside it as ``NAME.coverage.EXT``
+    (``default.volume.nrrd`` -> ``default.volume.coverage.nrrd``).
     """
 
-    inputs = {"volume": InputPort(Volume, "volumes; the last one is written", policy="latest")}
+    inputs = {
+        "volume": InputPort(Volume, "volumes; the last one is written", policy="latest"),
+        "coverage": InputPort(
+            Volume,
+            "hit counts of the volume; the last one is written beside it",
+            policy="latest",
+            optional=True,
+        ),
+    }
     outputs: ClassVar[dict[str, OutputPort]] = {}
     params = {"path": Param(str, "", "output file (.nrrd or .mha); empty: beside the output recording")}
 
@@ -269,20 +289,31 @@ class VolumeSink(Stage):
             raise StageConfigError(f"stage {self.name!r}: path {target} must end in .nrrd or .mha")
         self.target = target
         self.last: Volume | None = None
+        self.last_coverage: Volume | None = None
         self.written: list[Path] = []
 
     def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
-        self.last = payload
+        if port == "coverage":
+            self.last_coverage = payload
+        else:
+            self.last = payload
         return []
 
     def finish(self) -> Iterable[Out]:
-        from mlrecon.io.volume_io import write_volume
+        from mlrecon.io.volume_io import coverage_path, write_volume
 
         if self.last is None:
             self.context.log("no volume arrived; nothing written")
             return []
-        write_volume(self.target, self.last)
-        self.written = [self.target]
+        cov = self.last_coverage
+        if cov is not None and np.shape(cov.data) != np.shape(self.last.data):
+            self.context.log(
+                f"coverage grid {np.shape(cov.data)} differs from the volume's {np.shape(self.last.data)} "
+                "(not from the same compounding); coverage not written"
+            )
+            cov = None
+        write_volume(self.target, self.last, coverage=None if cov is None else cov.data)
+        self.written = [self.target] + ([coverage_path(self.target)] if cov is not None else [])
         return []
 
     def written_files(self) -> list[Path]:
