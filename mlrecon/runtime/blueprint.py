@@ -10,7 +10,14 @@ from __future__ import annotations
 import rerun.blueprint as rrb
 
 #: Subtrees that hold 2D-only or non-spatial data and should stay out of the 3D view.
-_NOT_3D = ["- /us/image/**", "- /truth/labels/**", "- /probe/mask/**", "- /runtime/**"]
+#: (The hit-count cloud, /volume/coverage, would sit on the volume's own cloud; it stays in the entity tree.)
+_NOT_3D = [
+    "- /us/image/**",
+    "- /truth/labels/**",
+    "- /probe/mask/**",
+    "- /runtime/**",
+    "- /volume/coverage/**",
+]
 
 
 def default_blueprint(*, us_topic: str = "/us/image", labels_topic: str = "/truth/labels") -> rrb.Blueprint:
