@@ -172,6 +172,9 @@ def test_distinct_starts_are_equal_up_to_a_quarter_turn_about_the_axis() -> None
     assert not _same_start(A, turned(x, 30.0), 0.01, 20.0)
     assert not _same_start(A, turned(z, 45.0), 0.01, 20.0)
     assert not _same_start(A, turned(z, 0.0, shift=0.02), 0.01, 20.0)
+    # with starts at half turns only, a quarter turn is a distinct start; a half turn is not
+    assert not _same_start(A, turned(z, 90.0), 0.01, 20.0, axis_turns=2)
+    assert _same_start(A, turned(z, 180.0), 0.01, 20.0, axis_turns=2)
 
 
 def test_twin_decided_by_depth_and_colour_where_the_mask_misses_the_ridge() -> None:

@@ -237,14 +237,16 @@ def rival_score(
     return out
 
 
-def _same_start(A: np.ndarray, B: np.ndarray, max_m: float, max_deg: float) -> bool:
+def _same_start(A: np.ndarray, B: np.ndarray, max_m: float, max_deg: float, axis_turns: int = 4) -> bool:
     """Whether poses ``A`` and ``B`` (4, 4) are one start of the full refinement: within ``max_m`` metres
-    and, up to a quarter turn about z of {P}, ``max_deg`` degrees."""
+    and, up to a multiple of ``360 / axis_turns`` degrees about z of {P} (the turns every start is refined
+    from anyway), ``max_deg`` degrees."""
     if np.linalg.norm(A[:3, 3] - B[:3, 3]) > max_m:
         return False
     D = A[:3, :3].T @ B[:3, :3]
-    for k in range(4):
-        if np.degrees(rotation_angle(D @ so3_exp(np.array([0.0, 0.0, k * np.pi / 2])))) <= max_deg:
+    n = max(int(axis_turns), 1)
+    for k in range(n):
+        if np.degrees(rotation_angle(D @ so3_exp(np.array([0.0, 0.0, 2 * np.pi * k / n])))) <= max_deg:
             return True
     return False
 
@@ -431,7 +433,9 @@ def global_search(
         for _, T in refined:
             if len(picked) >= n_refine:
                 break
-            if distinct_m > 0 and any(_same_start(T, X, distinct_m, distinct_deg) for X in picked + starts):
+            if distinct_m > 0 and any(
+                _same_start(T, X, distinct_m, distinct_deg, axis_turns) for X in picked + starts
+            ):
                 continue
             picked.append(T)
         starts += picked
