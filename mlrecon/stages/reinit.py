@@ -157,7 +157,7 @@ class GlobalReinit(Stage):
             float,
             0.0,
             "the fully refined starts skip a candidate within this distance (m) and distinct_deg of one "
-            "already taken, up to a quarter turn about the probe axis (0: off)",
+            "already taken, up to the search's turns about the probe axis (0: off)",
             min=0.0,
         ),
         "distinct_deg": Param(float, 20.0, "see distinct_m (degrees)", min=0.0),
@@ -368,7 +368,8 @@ class GlobalReinit(Stage):
             extra = f", {detail}" if detail else ""
             self.context.log(
                 f"t={self.t_search * 1e-9:.2f} s: no pose: {REFUSALS.get(reason, reason)} (score "
-                f"{self.last_score:.2f}{extra}); not logged again until a pose is emitted"
+                f"{self.last_score:.2f}{extra}); not logged again until a pose is emitted or the track is "
+                "seen right"
             )
         return Pose.missing()
 

@@ -333,9 +333,10 @@ def global_search(
         ``vote_deg`` degrees of the best pose or its twin (1: at the best pose only, the older rule).
     distinct_m, distinct_deg : float
         With ``distinct_m`` > 0, the ``n_refine`` starts of each list skip a quick-refined candidate within
-        ``distinct_m`` metres and ``distinct_deg`` degrees of a start already taken, up to a quarter turn
-        about the probe axis (those turns are refined from every start anyway): the best few after the
-        quick refinement are often one basin, and the truth's is then never fully refined.
+        ``distinct_m`` metres and ``distinct_deg`` degrees of a start already taken, up to a multiple of
+        ``360 / axis_turns`` degrees about the probe axis (those turns are refined from every start
+        anyway): the best few after the quick refinement are often one basin, and the truth's is then
+        never fully refined.
     refine_region : bool
         Use the tracker's region (colour contour) term in the full refinement too. Off by default: with
         the hand over much of the probe it drags even the true pose away (on the development scans, three
