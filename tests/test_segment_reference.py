@@ -99,3 +99,32 @@ def test_reference_files(tmp_path: Path) -> None:
     np.save(tmp_path / "empty.npy", np.zeros_like(refs[0][1]))
     with pytest.raises(StageConfigError, match="empty"):
         _stage(tmp_path, reference_images=["ref0.npy"], reference_masks=["empty.npy"])
+
+
+def test_probe_pixels_without_depth_join_the_mask_they_touch() -> None:
+    """A depth hole over part of the probe (projector shadow, grazing sides) stays in the mask; a
+    probe-coloured patch without depth that touches nothing of the probe does not."""
+    rng = np.random.default_rng(1)
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.01, np.array([0.1, 0.2, 0.0])), rng)
+    vs, us = np.nonzero(f.mask)
+    color, depth = f.color.copy(), f.depth.copy()
+    # a hole 6 pixels wide along the probe's right edge in each row, as a projector shadow leaves it
+    right = np.zeros_like(f.mask)
+    for v in np.unique(vs):
+        u1 = us[vs == v].max()
+        right[v, max(u1 - 5, 0) : u1 + 1] = True
+    hole = right & f.mask
+    depth[hole] = 0
+    # a patch of the probe's own colour, far from it, on a depth hole of the table
+    patch = (slice(20, 45), slice(20, 45))
+    color[patch] = np.median(f.color[f.mask & ~hole], axis=0).astype(np.uint8)
+    depth[patch] = 0
+    model = ReferenceAppearance(render_references(sc.probe), SegmentParams(object_size_m=0.17))
+    m = model.segment(color, depth, sc.K)
+    assert (m & hole).sum() > 0.8 * hole.sum(), ((m & hole).sum(), hole.sum())
+    assert not m[patch].any()
+    assert (m & ~f.mask).sum() < 0.05 * f.mask.sum()
+    # without the growth the hole is lost: the test measures the growth, not the scene
+    bare = ReferenceAppearance(render_references(sc.probe), SegmentParams(object_size_m=0.17, grow_px=0))
+    assert (bare.segment(color, depth, sc.K) & hole).sum() < 0.3 * hole.sum()

@@ -105,6 +105,7 @@ class SegmentParams:
     use_depth: bool = True
     min_area_px: int = 30
     open_iterations: int = 1
+    grow_px: int = 8
     object_size_m: float = 0.0
 
 
@@ -202,12 +203,21 @@ class ReferenceAppearance:
         return m
 
     def _segment(self, rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray | None) -> np.ndarray:
-        prob = self.probability(rgb)
-        m = prob > self.p.threshold
+        colour = self.probability(rgb) > self.p.threshold
+        grow = colour
+        m = colour
         if self.p.use_depth and depth is not None and K is not None:
-            m &= self.height_mask(np.asarray(depth), K)
+            d = np.asarray(depth)
+            m = colour & self.height_mask(d, K)
+            # Probe-coloured pixels without depth (projector shadow, grazing angles on the probe's sides)
+            # may join the depth-supported mask they touch; nothing else may.
+            grow = m | (colour & ~((d >= self.p.d_min) & (d <= self.p.d_max)))
         if self.p.open_iterations:
             m = ndimage.binary_opening(m, iterations=self.p.open_iterations)
+        if self.p.grow_px and m.any():
+            # geodesic dilation within `grow`: restores the edges the opening took from the parts it kept
+            # and adds the adjacent depth holes, but never a blob the opening removed
+            m = ndimage.binary_dilation(m, iterations=self.p.grow_px, mask=grow)
         lab, n = ndimage.label(m)
         if n == 0:
             m = np.zeros_like(m)
