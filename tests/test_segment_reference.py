@@ -128,3 +128,8 @@ def test_probe_pixels_without_depth_join_the_mask_they_touch() -> None:
     # without the growth the hole is lost: the test measures the growth, not the scene
     bare = ReferenceAppearance(render_references(sc.probe), SegmentParams(object_size_m=0.17, grow_px=0))
     assert (bare.segment(color, depth, sc.K) & hole).sum() < 0.3 * hole.sum()
+
+
+def test_the_stage_passes_grow_px_to_the_model(tmp_path: Path) -> None:
+    assert _stage(tmp_path).model.p.grow_px == SegmentParams().grow_px > 0
+    assert _stage(tmp_path, grow_px=0).model.p.grow_px == 0

@@ -90,6 +90,13 @@ class ReferenceSegmenter(Stage):
         "use_depth": Param(bool, True, "gate the colour model by depth above the table plane"),
         "d_min": Param(float, 0.1, "nearest valid depth, metres", min=0.0),
         "d_max": Param(float, 2.0, "farthest valid depth, metres", min=0.0),
+        "grow_px": Param(
+            int,
+            8,
+            "grow the mask by up to this many pixels (at the downsampled size) into touching probe-coloured "
+            "pixels without depth; 0 = off",
+            min=0,
+        ),
     }
 
     def setup(self) -> None:
@@ -119,6 +126,7 @@ class ReferenceSegmenter(Stage):
             use_depth=bool(self.pv["use_depth"]),
             d_min=float(self.pv["d_min"]),
             d_max=float(self.pv["d_max"]),
+            grow_px=int(self.pv["grow_px"]),
             object_size_m=float(np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0))),
         )
         try:

@@ -1,0 +1,151 @@
+"""segment.reference mask quality against /truth/probe_mask: precision, recall, IoU; grow_px 0 as baseline.
+
+On simulated scans (phantom A, ``seeds`` per scan mode, default 3, from ``first_seed`` 100, ``seconds``
+default 6, 640x480), the default segmenter is run at its 3 Hz cadence on the recorded colour and depth,
+and each mask is scored against the simulator's mask of the visible probe. The baseline in the same run
+is the same segmenter without the growth into the probe's depth holes (``grow_px`` 0, the segmenter before
+the ninth session). Where the mask misses probe pixels, the report splits them by why: the colour model
+said background (``missed_colour``), the pixel has no depth (``missed_no_depth``), or neither (the height
+test, the opening, or the component choice: ``missed_other``); each a fraction of the probe's pixels.
+
+Options: ``seeds``, ``first_seed``, ``seconds``, ``resolution``, ``recordings=DIR`` (use
+``DIR/<mode>_<seed>.mcap`` where it exists, as ``mlrecon bench track`` keeps them), ``keep=DIR``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mlrecon.cli.bench import BENCH_DIR, load_path
+
+REPO = Path(__file__).resolve().parents[1]
+_pipeline = load_path(BENCH_DIR / "_pipeline.py")
+MODES = ("linear", "back-and-forth", "spiral")
+
+
+def _recording(opts: dict[str, Any], workdir: Path, mode: str, seed: int) -> Path:
+    seconds = float(opts.get("seconds", 6))
+    resolution = str(opts.get("resolution", "640x480"))
+    name = f"{mode}_{seed}"
+    if opts.get("recordings"):
+        rec = Path(str(opts["recordings"])) / f"{name}.mcap"
+        if rec.is_file():
+            why = _pipeline.recording_mismatch(rec, mode=mode, seed=seed, seconds=seconds)
+            if why:
+                raise ValueError(f"option recordings: {why}; pass the matching options (e.g. -o seconds=)")
+            return rec
+    out = workdir / f"{name}.mcap"
+    args = _pipeline.simulate_args(mode, seed, seconds, resolution, out)
+    r = subprocess.run([sys.executable, "-m", "mlrecon", *args], cwd=REPO, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"mlrecon {' '.join(args)} failed: {r.stderr.strip()[-2000:]}")
+    return out
+
+
+def score_masks(rec: Path, grow_px: int, downsample: int = 2, cadence_s: float = 1 / 3) -> dict[str, float]:
+    """Mean mask scores of segment.reference (default mesh references) on one recording.
+
+    Returns
+    -------
+    dict
+        ``precision``, ``recall``, ``iou`` (means over the checks where the probe is visible),
+        ``recall_min`` (the worst check), ``missed_colour`` / ``missed_no_depth`` / ``missed_other``
+        (means, fractions of the probe's pixels), ``checks``.
+    """
+    from mlrecon.io.mcap_io import read
+    from mlrecon.render.mesh import make_linear_probe
+    from mlrecon.stages.segment import render_references
+    from mlrecon.track.appearance import ReferenceAppearance, SegmentParams
+
+    mesh = make_linear_probe()
+    size = float(np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0)))
+    params = SegmentParams(object_size_m=size)
+    model = ReferenceAppearance(render_references(mesh, 2), dataclasses.replace(params, grow_px=grow_px))
+    topics = ["/camera/color", "/camera/depth", "/camera/calibration", "/truth/probe_mask"]
+    frames: dict[str, dict[int, np.ndarray]] = {t: {} for t in topics[:2] + topics[3:]}
+    K: np.ndarray | None = None
+    last = -(10**18)
+    rows = []
+    s = downsample
+    for topic, t, p in read(rec, topics):
+        if topic == "/camera/calibration":
+            K = np.asarray(p.K, float).copy()
+            K[:2] /= s
+            continue
+        frames[topic][t] = p.data
+        if K is None or not all(t in f for f in frames.values()):
+            continue
+        c, d, truth = (frames[k].pop(t) for k in ("/camera/color", "/camera/depth", "/truth/probe_mask"))
+        for f in frames.values():  # frames of other times never complete now
+            for k in [k for k in f if k < t]:
+                del f[k]
+        if (t - last) * 1e-9 < cadence_s - 1e-3:
+            continue
+        last = t
+        c, d, truth = c[::s, ::s], d[::s, ::s], truth[::s, ::s] > 0
+        m = model.segment(c, d, K)
+        n = int(truth.sum())
+        if n == 0:
+            continue
+        colour = model.probability(c) > params.threshold
+        no_depth = ~((d >= params.d_min) & (d <= params.d_max))
+        miss = truth & ~m
+        rows.append(
+            (
+                (m & truth).sum() / max(int(m.sum()), 1),
+                (m & truth).sum() / n,
+                (m & truth).sum() / max(int((m | truth).sum()), 1),
+                (miss & ~colour).sum() / n,
+                (miss & colour & no_depth).sum() / n,
+                (miss & colour & ~no_depth).sum() / n,
+            )
+        )
+    a = np.array(rows, float).reshape(-1, 6)
+    keys = ("precision", "recall", "iou", "missed_colour", "missed_no_depth", "missed_other")
+    out = {k: float(a[:, i].mean()) if len(a) else float("nan") for i, k in enumerate(keys)}
+    out["recall_min"] = float(a[:, 1].min()) if len(a) else float("nan")
+    out["checks"] = len(a)
+    return out
+
+
+def run(options: dict[str, Any]) -> dict[str, Any]:
+    quick = bool(options.get("quick"))
+    seeds = int(options.get("seeds", 1 if quick else 3))
+    first = int(options.get("first_seed", 100))
+    if quick:
+        options = {**options, "seconds": options.get("seconds", 2)}
+    from mlrecon.track.appearance import SegmentParams
+
+    keep = options.get("keep")
+    t0 = time.perf_counter()
+    scans = []
+    with tempfile.TemporaryDirectory(prefix="bench_segment_") as tmp:
+        workdir = Path(str(keep)) if keep and keep not in ("1", "true") else Path(tmp)
+        workdir.mkdir(parents=True, exist_ok=True)
+        for mode in MODES:
+            for seed in range(first, first + seeds):
+                rec = _recording(options, workdir, mode, seed)
+                ours = score_masks(rec, grow_px=SegmentParams.grow_px)
+                base = score_masks(rec, grow_px=0)
+                scans.append({"scan": f"{mode}_{seed}", "ours": ours, "baseline_grow_px_0": base})
+    mean = {
+        side: {
+            k: float(np.nanmean([s[side][k] for s in scans]))
+            for k in ("precision", "recall", "iou", "recall_min")
+        }
+        for side in ("ours", "baseline_grow_px_0")
+    }
+    return {
+        "scans": scans,
+        "mean": mean,
+        "recall_ratio": mean["ours"]["recall"] / max(mean["baseline_grow_px_0"]["recall"], 1e-9),
+        "bench_wall_s": time.perf_counter() - t0,
+    }
