@@ -152,10 +152,10 @@ class GlobalReinit(Stage):
         "n_points": Param(int, 200, "points per view", min=20),
         "n_inplane": Param(int, 12, "in-plane rotations per view", min=1),
         "n_candidates": Param(int, 96, "coarse hypotheses given a quick refinement", min=1),
-        "n_refine": Param(int, 3, "hypotheses fully refined and render-scored", min=1),
+        "n_refine": Param(int, 4, "hypotheses fully refined and render-scored", min=1),
         "distinct_m": Param(
             float,
-            0.0,
+            0.01,
             "the fully refined starts skip a candidate within this distance (m) and distinct_deg of one "
             "already taken, up to the search's turns about the probe axis (0: off)",
             min=0.0,
