@@ -156,6 +156,47 @@ def test_a_decided_pose_of_a_mostly_hidden_probe_needs_min_visible(cache: Path, 
         assert any("(min_visible)" in m and "% visible" in m for m in logged), logged
 
 
+def test_a_half_hidden_decided_pose_needs_the_previous_search_to_agree(cache: Path) -> None:
+    from mlrecon.geometry.transforms import make_T
+    from mlrecon.render.mesh import make_box
+
+    sc = TestScene()
+    vz = sc.probe.vertices[:, 2]
+    length = float(vz.max() - vz.min())
+    sc.hand = make_box((0.10, 0.06, 0.45 * length), (0.0, 0.0, float(vz.min()) + 0.25 * length))
+    T_W = sc.probe_pose_W(0.0, 0.0, np.array([0.1, 0.2, 0.3]))
+    rng = np.random.default_rng(0)
+    frames = {
+        1: sc.render(T_W, rng),
+        2: sc.render(T_W, rng),
+        3: sc.render(T_W @ make_T(np.eye(3), [0, 0.04, 0]), rng),
+    }
+    # every pose of this scene counts as half hidden, so only the agreement decides
+    p = {k: v.default for k, v in GlobalReinit.params.items()} | {"agree_below_visible": 1.0}
+    logged: list[str] = []
+    st = GlobalReinit(p, StageContext("reinit", np.random.default_rng(0), cache_dir=cache, log=logged.append))
+    st.setup()
+    st.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
+    ms = 1_000_000  # checks a millisecond apart: well within agree_gap_s
+
+    def check(i: int) -> Pose:
+        f = frames[i]
+        st.process("color", i * ms, Image(f.color, "rgb8"))
+        st.process("depth", i * ms, Image(f.depth, "32FC1"))
+        st.process("mask", i * ms, Image(f.mask.astype(np.uint8) * 255, "mono8"))
+        return _pose(
+            st.process("divergence", i * ms, DivergenceCheck(np.zeros(3), np.zeros(3), 0.2, 0.1, True))
+        )
+
+    first = check(1)
+    assert not first.valid and st.last_reason == "half hidden, not confirmed"
+    assert any("agree_below_visible" in m and "% visible" in m for m in logged), logged
+    second = check(2)  # the same probe again: the two searches agree
+    assert second.valid and np.linalg.norm(second.T[:3, 3] - frames[2].T_C_P[:3, 3]) < 0.01
+    moved = check(3)  # 40 mm away from the last search's pose: no agreement, no pose
+    assert not moved.valid and st.last_reason == "half hidden, not confirmed"
+
+
 def test_distinct_starts_are_equal_up_to_a_quarter_turn_about_the_axis() -> None:
     from mlrecon.geometry.transforms import make_T, so3_exp
     from mlrecon.track.global_search import _same_start
@@ -280,8 +321,11 @@ def test_stage_rejects_an_ambiguous_search(cache: Path, monkeypatch: pytest.Monk
     import mlrecon.stages.reinit as reinit
     from mlrecon.track.global_search import SearchResult
 
-    # the score and rival rules alone (the scripted pose renders nothing, so no visibility floor)
-    p = {k: v.default for k, v in GlobalReinit.params.items()} | {"min_visible": 0.0}
+    # the score and rival rules alone (the scripted pose renders nothing, so no visibility rules)
+    p = {k: v.default for k, v in GlobalReinit.params.items()} | {
+        "min_visible": 0.0,
+        "agree_below_visible": 0.0,
+    }
     st = GlobalReinit(p, StageContext("reinit", np.random.default_rng(0), cache_dir=cache))
     st.setup()
     st.process("calibration", 0, CameraInfo(np.diag([500.0, 500.0, 1.0]), 64, 48))

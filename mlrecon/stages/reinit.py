@@ -28,6 +28,8 @@ REFUSALS = {
     "twin undecided": "the frame does not decide the 180-degree twin (the parts that tell it hidden, or "
     "their costs too close)",
     "probe mostly hidden": "too little of the best pose's rendered probe is visible (min_visible)",
+    "half hidden, not confirmed": "under agree_below_visible of the best pose's rendered probe is visible "
+    "and the previous search does not agree with it",
     "twin undecided, probe mostly hidden": "the 180-degree twin is undecided and under undecided_min_visible "
     "of the probe is visible",
 }
@@ -254,6 +256,14 @@ class GlobalReinit(Stage):
             min=0.0,
             max=1.0,
         ),
+        "agree_below_visible": Param(
+            float,
+            0.45,
+            "a frame-decided pose with under this fraction of its rendered pixels visible is emitted only if "
+            "the previous search (within agree_gap_s) agrees with it (0: off)",
+            min=0.0,
+            max=1.0,
+        ),
         "undecided_min_visible": Param(
             float,
             0.5,
@@ -340,6 +350,14 @@ class GlobalReinit(Stage):
         ``agree_deg``."""
         dt, da = pose_difference(T, T_prev)
         return dt <= float(self.pv["agree_m"]) and da <= float(self.pv["agree_deg"])
+
+    def _previous_agrees(self, t: int, T: np.ndarray, prev: tuple[int, np.ndarray] | None) -> bool:
+        """Whether the previous search's best pose ``prev`` (its time, (4, 4) pose) is at most
+        ``agree_gap_s`` before ``t`` and the same hypothesis as ``T``."""
+        gap = float(self.pv["agree_gap_s"])
+        if prev is None or gap <= 0 or (t - prev[0]) * 1e-9 > gap:
+            return False
+        return self._agree(T, prev[1])
 
     def _confirm(self, t: int, T: np.ndarray) -> bool:
         """Whether a track with an undecided twin is decided at the consistent check ``t``: the twin test
@@ -446,8 +464,7 @@ class GlobalReinit(Stage):
         if res.tried:
             rival = rival_score(res.T, res.tried, float(self.pv["rival_m"]), float(self.pv["rival_deg"]))
         if res.score - rival < float(self.pv["min_margin"]):
-            gap = float(self.pv["agree_gap_s"])
-            if prev is None or gap <= 0 or (t - prev[0]) * 1e-9 > gap or not self._agree(res.T, prev[1]):
+            if not self._previous_agrees(t, res.T, prev):
                 return self._refuse("rival")
             self.last_reason = "rival, but the previous search agrees"
         T = res.T
@@ -460,11 +477,16 @@ class GlobalReinit(Stage):
         if not self.symmetric and twin_decided(res, min_margin, min_px, voter_px, single_px):
             if keep is False and prior_decided:
                 return self._refuse("twin against the prior")
-            floor = float(self.pv["min_visible"])
-            if floor > 0:
+            floor, confirm_below = float(self.pv["min_visible"]), float(self.pv["agree_below_visible"])
+            if floor > 0 or confirm_below > 0:
                 vis = visible_fraction(self.mesh, T, np.asarray(d.data, np.float64), self.K)
                 if vis < floor:
                     return self._refuse("probe mostly hidden", f"{100 * vis:.0f} % visible")
+                if vis < confirm_below and not self._previous_agrees(t, T, prev):
+                    # With most of the probe under the hand, consecutive searches land in different
+                    # basins (a quarter turn, 120 deg) that outscore their rivals by a margin: one frame
+                    # is not evidence enough, two that agree are.
+                    return self._refuse("half hidden, not confirmed", f"{100 * vis:.0f} % visible")
             return self._emit(T, True)
         if keep is None:
             mode = str(self.pv["emit_undecided"])
