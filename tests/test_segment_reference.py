@@ -130,6 +130,40 @@ def test_probe_pixels_without_depth_join_the_mask_they_touch() -> None:
     assert (bare.segment(color, depth, sc.K) & hole).sum() < 0.3 * hole.sum()
 
 
+def test_a_speckled_dark_surface_does_not_outgrow_the_probe() -> None:
+    """A probe-coloured surface above the table seen in speckles (a phantom's dark side face at a grazing
+    angle: small blocks with depth, the gaps without) is many small pieces; grown, it would be one blob
+    larger than the probe. The probe is chosen before the growth, so it stays the mask."""
+    rng = np.random.default_rng(2)
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.01, np.array([0.1, 0.2, 0.0])), rng)
+    color, depth = f.color.copy(), f.depth.copy()
+    probe_rgb = np.median(f.color[f.mask], axis=0).astype(np.uint8)
+    H, W = f.mask.shape
+    vs, us = np.nonzero(f.mask)
+    # a strip 1.5 times the probe's area, in the rows farthest from the probe
+    rows = slice(H - 34, H - 4) if vs.mean() < H / 2 else slice(4, 34)
+    strip = np.zeros_like(f.mask)
+    strip[rows, 4 : 4 + int(1.5 * f.mask.sum() / 30)] = True
+    assert not (strip & f.mask).any()
+    color[strip] = probe_rgb
+    block = np.zeros_like(f.mask)
+    vv, uu = np.mgrid[0:H, 0:W]
+    block = strip & (vv % 6 < 4) & (uu % 6 < 4)  # 4x4 blocks with depth 2 px apart
+    depth[strip] = 0
+    depth[block] = f.depth[block] - 0.03  # 3 cm above the table
+    # pieces count as the same probe within the object's projected size: the strip is farther than that
+    size = 0.05
+    r_px = sc.K[0, 0] * size / float(np.median(f.depth[f.mask]))
+    sv, su = np.nonzero(strip)
+    assert abs(sv.mean() - vs.mean()) > r_px
+    model = ReferenceAppearance(render_references(sc.probe), SegmentParams(object_size_m=size))
+    m = model.segment(color, depth, sc.K)
+    assert not (m & strip).any(), (m & strip).sum()
+    # the probe is the mask (the small object size leaves out some of its own farther pieces)
+    assert (m & f.mask).sum() > 0.5 * f.mask.sum()
+
+
 def test_the_stage_passes_grow_px_to_the_model(tmp_path: Path) -> None:
     assert _stage(tmp_path).model.p.grow_px == SegmentParams().grow_px > 0
     assert _stage(tmp_path, grow_px=0).model.p.grow_px == 0

@@ -214,31 +214,33 @@ class ReferenceAppearance:
             grow = m | (colour & ~((d >= self.p.d_min) & (d <= self.p.d_max)))
         if self.p.open_iterations:
             m = ndimage.binary_opening(m, iterations=self.p.open_iterations)
-        if self.p.grow_px and m.any():
-            # geodesic dilation within `grow`: restores the edges the opening took from the parts it kept
-            # and adds the adjacent depth holes, but never a blob the opening removed
-            m = ndimage.binary_dilation(m, iterations=self.p.grow_px, mask=grow)
         lab, n = ndimage.label(m)
         if n == 0:
-            m = np.zeros_like(m)
-        else:
-            sizes = np.bincount(lab.ravel())[1:]
-            big = int(np.argmax(sizes)) + 1
-            if sizes[big - 1] < self.p.min_area_px:
-                m = np.zeros_like(m)
-            else:
-                # keep the largest component and those close enough to be the same probe (split by the
-                # hand): centroid within the object's projected size of the largest one's
-                keep = [big]
-                if K is not None and self.p.object_size_m > 0 and depth is not None:
-                    idx = np.arange(1, n + 1)
-                    cen = np.array(ndimage.center_of_mass(m, lab, idx)).reshape(-1, 2)
-                    zb = np.asarray(depth)[lab == big]
-                    zb = zb[zb > 0]
-                    z = float(np.median(zb)) if zb.size else 1.0
-                    r_px = K[0, 0] * self.p.object_size_m / max(z, 1e-3)
-                    close = np.linalg.norm(cen - cen[big - 1], axis=1) <= r_px
-                    keep = list(idx[close & (sizes >= self.p.min_area_px)])
-                m = np.isin(lab, keep)
-                m = ndimage.binary_fill_holes(m)
+            return np.zeros_like(m)
+        sizes = np.bincount(lab.ravel())[1:]
+        big = int(np.argmax(sizes)) + 1
+        if sizes[big - 1] < self.p.min_area_px:
+            return np.zeros_like(m)
+        # keep the largest component and the pieces close enough to be the same probe (split by the
+        # hand, any size: the growth below joins them): centroid within the object's projected size of
+        # the largest one's
+        keep = [big]
+        if K is not None and self.p.object_size_m > 0 and depth is not None:
+            idx = np.arange(1, n + 1)
+            cen = np.array(ndimage.center_of_mass(m, lab, idx)).reshape(-1, 2)
+            zb = np.asarray(depth)[lab == big]
+            zb = zb[zb > 0]
+            z = float(np.median(zb)) if zb.size else 1.0
+            r_px = K[0, 0] * self.p.object_size_m / max(z, 1e-3)
+            close = np.linalg.norm(cen - cen[big - 1], axis=1) <= r_px
+            min_piece = 1 if self.p.grow_px else self.p.min_area_px
+            keep = list(idx[close & (sizes >= min_piece)])
+        m = np.isin(lab, keep)
+        if self.p.grow_px:
+            # geodesic dilation within `grow`, of the kept components only: restores the edges the
+            # opening took from them and adds the adjacent depth holes. The choice comes first because
+            # grown, phantom B's dark side face (speckles after the opening, filled in) outsized the
+            # hand-covered probe beside it.
+            m = ndimage.binary_dilation(m, iterations=self.p.grow_px, mask=grow)
+        m = ndimage.binary_fill_holes(m)
         return np.asarray(m, bool)
