@@ -93,8 +93,8 @@ class ReferenceSegmenter(Stage):
         "grow_px": Param(
             int,
             8,
-            "grow the mask by up to this many pixels (at the downsampled size) into touching probe-coloured "
-            "pixels without depth; 0 = off",
+            "grow the chosen probe pieces by up to this many pixels (at the downsampled size) into touching "
+            "probe-coloured pixels without depth or above the table (the opening's edges); 0 = off",
             min=0,
         ),
     }

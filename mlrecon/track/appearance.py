@@ -94,7 +94,34 @@ def fit_plane_ransac(
 
 @dataclasses.dataclass
 class SegmentParams:
-    """Segmentation settings."""
+    """Segmentation settings.
+
+    Attributes
+    ----------
+    prior : float
+        Prior probability of a pixel being probe, for the colour posterior.
+    threshold : float
+        A pixel is probe-coloured where the posterior exceeds this.
+    bg_learning_rate : float
+        How fast the background histogram follows the live frames (per frame, 0-1).
+    min_height_m : float
+        A probe pixel stands this far (m) above the depth's dominant plane (the table).
+    d_min, d_max : float
+        Valid depth range (m); outside it a pixel has no depth.
+    use_depth : bool
+        Gate the colour by the height test (and grow into depth holes); False: colour alone.
+    min_area_px : int
+        The largest component must have at least this many pixels (at the working resolution), and
+        without the growth so must every other piece kept.
+    open_iterations : int
+        Binary opening before the components are labelled (removes speckle).
+    grow_px : int
+        Geodesic dilation (pixels) of the kept pieces into probe-coloured pixels that pass the height
+        test or have no depth; 0 = off.
+    object_size_m : float
+        The probe's size (m, its bounding-box diagonal): pieces whose centroid lies within its projected
+        size of the largest component's are the same probe (split by the hand); 0 = the largest only.
+    """
 
     prior: float = 0.1
     threshold: float = 0.5
