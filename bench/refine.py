@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from mlrecon.errors import OptionError
 from mlrecon.eval.poses import PoseSeries, pose_metrics
 from mlrecon.refine.baselines import kalman_filter, mean_filter, median_filter, one_euro_filter
 from mlrecon.refine.dataset import Scan, make_scan
@@ -82,7 +83,7 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     source = str(options.get("source", "sim"))
     which = str(options.get("error_model", "fitted"))
     if which not in ("fitted", "hand"):
-        raise ValueError(f"option error_model={which}: expected fitted or hand")
+        raise OptionError(f"option error_model={which}: expected fitted or hand")
     err = fitted_error_model() if which == "fitted" else TrackerErrorModel()
     refiner = OnnxRefiner(model)
     methods = _methods(refiner)

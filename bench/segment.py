@@ -8,8 +8,10 @@ the ninth session). Where the mask misses probe pixels, the report splits them b
 said background (``missed_colour``), the pixel has no depth (``missed_no_depth``), or neither (the height
 test, the opening, or the component choice: ``missed_other``); each a fraction of the probe's pixels.
 
-Options: ``seeds``, ``first_seed``, ``seconds``, ``resolution``, ``recordings=DIR`` (use
-``DIR/<mode>_<seed>.mcap`` where it exists, as ``mlrecon bench track`` keeps them), ``keep=DIR``.
+Options: ``seeds``, ``first_seed``, ``seconds``, ``resolution``, ``phantoms`` (default ``A``; e.g.
+``A,B,C``: phantom B's dark side faces are a probe-coloured surface beside the probe), ``recordings=DIR``
+(use ``DIR/<mode>_<seed>.mcap`` on phantom A, as ``mlrecon bench track`` keeps them, and
+``DIR/<phantom>_<mode>_<seed>.mcap`` on the others, where it exists), ``keep=DIR``.
 """
 
 from __future__ import annotations
@@ -25,25 +27,32 @@ from typing import Any
 import numpy as np
 
 from mlrecon.cli.bench import BENCH_DIR, load_path
+from mlrecon.errors import OptionError
 
 REPO = Path(__file__).resolve().parents[1]
 _pipeline = load_path(BENCH_DIR / "_pipeline.py")
 MODES = ("linear", "back-and-forth", "spiral")
+PHANTOMS = ("A", "B", "C")
 
 
-def _recording(opts: dict[str, Any], workdir: Path, mode: str, seed: int) -> Path:
+def scan_name(phantom: str, mode: str, seed: int) -> str:
+    """``MODE_SEED`` on phantom A (the name ``mlrecon bench track`` keeps), else ``PHANTOM_MODE_SEED``."""
+    return f"{mode}_{seed}" if phantom == "A" else f"{phantom}_{mode}_{seed}"
+
+
+def _recording(opts: dict[str, Any], workdir: Path, mode: str, seed: int, phantom: str = "A") -> Path:
     seconds = float(opts.get("seconds", 6))
     resolution = str(opts.get("resolution", "640x480"))
-    name = f"{mode}_{seed}"
+    name = scan_name(phantom, mode, seed)
     if opts.get("recordings"):
         rec = Path(str(opts["recordings"])) / f"{name}.mcap"
         if rec.is_file():
-            why = _pipeline.recording_mismatch(rec, mode=mode, seed=seed, seconds=seconds)
+            why = _pipeline.recording_mismatch(rec, mode=mode, seed=seed, seconds=seconds, phantom=phantom)
             if why:
-                raise ValueError(f"option recordings: {why}; pass the matching options (e.g. -o seconds=)")
+                raise OptionError(f"option recordings: {why}; pass the matching options (e.g. -o seconds=)")
             return rec
     out = workdir / f"{name}.mcap"
-    args = _pipeline.simulate_args(mode, seed, seconds, resolution, out)
+    args = _pipeline.simulate_args(mode, seed, seconds, resolution, out, phantom=phantom)
     r = subprocess.run([sys.executable, "-m", "mlrecon", *args], cwd=REPO, capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError(f"mlrecon {' '.join(args)} failed: {r.stderr.strip()[-2000:]}")
@@ -124,18 +133,28 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
         options = {**options, "seconds": options.get("seconds", 2)}
     from mlrecon.track.appearance import SegmentParams
 
+    phantoms = [p.strip() for p in str(options.get("phantoms", "A")).split(",") if p.strip()]
+    unknown = [p for p in phantoms if p not in PHANTOMS]
+    if unknown or not phantoms:
+        raise OptionError(
+            f"option phantoms: expected a comma-separated list of {', '.join(PHANTOMS)}, got "
+            f"{options.get('phantoms')!r}"
+        )
     keep = options.get("keep")
     t0 = time.perf_counter()
     scans = []
     with tempfile.TemporaryDirectory(prefix="bench_segment_") as tmp:
         workdir = Path(str(keep)) if keep and keep not in ("1", "true") else Path(tmp)
         workdir.mkdir(parents=True, exist_ok=True)
-        for mode in MODES:
-            for seed in range(first, first + seeds):
-                rec = _recording(options, workdir, mode, seed)
-                ours = score_masks(rec, grow_px=SegmentParams.grow_px)
-                base = score_masks(rec, grow_px=0)
-                scans.append({"scan": f"{mode}_{seed}", "ours": ours, "baseline_grow_px_0": base})
+        for phantom in phantoms:
+            for mode in MODES:
+                for seed in range(first, first + seeds):
+                    rec = _recording(options, workdir, mode, seed, phantom)
+                    ours = score_masks(rec, grow_px=SegmentParams.grow_px)
+                    base = score_masks(rec, grow_px=0)
+                    scans.append(
+                        {"scan": scan_name(phantom, mode, seed), "ours": ours, "baseline_grow_px_0": base}
+                    )
     mean = {
         side: {
             k: float(np.nanmean([s[side][k] for s in scans]))

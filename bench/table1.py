@@ -39,6 +39,7 @@ import numpy as np
 
 from mlrecon.cli import main as cli_main
 from mlrecon.cli.bench import BENCH_DIR, load_path
+from mlrecon.errors import OptionError
 from mlrecon.eval.poses import PoseSeries, pose_metrics
 from mlrecon.io.mcap_io import read
 from mlrecon.refine.baselines import kalman_filter, median_filter
@@ -137,16 +138,16 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
     keep = options.get("workdir")
     reuse = str(options.get("chain", "rerun"))
     if reuse not in ("rerun", "reuse"):
-        raise ValueError(f"option chain={reuse}: expected rerun or reuse")
+        raise OptionError(f"option chain={reuse}: expected rerun or reuse")
     names = [v for v in str(options.get("variants", ",".join(VARIANTS))).split(",") if v]
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
-        raise ValueError(
+        raise OptionError(
             f"option variants: unknown {', '.join(unknown)}; expected some of {', '.join(VARIANTS)}"
         )
     modes = [m for m in str(options.get("modes", ",".join(MODES))).split(",") if m]
     if any(m not in MODES for m in modes):
-        raise ValueError(f"option modes={options['modes']}: expected some of {', '.join(MODES)}")
+        raise OptionError(f"option modes={options['modes']}: expected some of {', '.join(MODES)}")
     refiner = OnnxRefiner()
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(str(keep)) if keep else Path(tmp)

@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from mlrecon.cli.bench import BENCH_DIR, load_path
+from mlrecon.errors import OptionError
 
 REPO = Path(__file__).resolve().parents[1]
 _pipeline = load_path(BENCH_DIR / "_pipeline.py")
@@ -91,7 +92,7 @@ def _given(opts: dict[str, Any], name: str, **expected: object) -> Path | None:
         return None
     why = _pipeline.recording_mismatch(rec, **expected)
     if why:
-        raise ValueError(f"option recordings: {why}; pass the matching options (e.g. -o seconds=)")
+        raise OptionError(f"option recordings: {why}; pass the matching options (e.g. -o seconds=)")
     return rec
 
 
@@ -548,7 +549,7 @@ def run(options: dict[str, Any]) -> dict[str, Any]:
         elif mode == "recovery":
             res = _recovery(options, workdir)
         else:
-            raise ValueError(f"mode must be speed, accuracy or recovery, got {mode!r}")
+            raise OptionError(f"mode must be speed, accuracy or recovery, got {mode!r}")
         res["bench_wall_s"] = time.perf_counter() - t0
         res["mode"] = mode
         return res
