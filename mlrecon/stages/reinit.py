@@ -391,19 +391,22 @@ class GlobalReinit(Stage):
             )
         return Pose.missing()
 
-    def _emit(self, T: np.ndarray, decided: bool) -> Pose:
+    def _emit(self, T: np.ndarray, decided: bool, visible: float | None = None) -> Pose:
         """The emitted pose: ``T`` polished on its frame (:func:`~mlrecon.track.global_search.polish`)
         where ``polish_frames`` > 0, the frame has colour and at least ``polish_min_visible`` of the
         probe is visible, and the polished pose's rendered score is at most ``polish_max_score_drop``
         under ``T``'s (the region term dragged by the hand lowers it: on the development scans the two
-        polishes that turned a pose 5-9 degrees away from the truth lost 0.03-0.06)."""
+        polishes that turned a pose 5-9 degrees away from the truth lost 0.03-0.06). ``visible``: ``T``'s
+        visible fraction on this frame where the search has it already (:func:`visible_fraction`)."""
         self.decided_now = decided
         self.logged_refusals.clear()
         n = int(self.pv["polish_frames"])
         self.last_polished = False
         if n > 0 and self._frame is not None and self.K is not None:
             color, depth, mask = self._frame
-            if visible_fraction(self.mesh, T, depth, self.K) >= float(self.pv["polish_min_visible"]):
+            if visible is None:
+                visible = visible_fraction(self.mesh, T, depth, self.K)
+            if visible >= float(self.pv["polish_min_visible"]):
                 X, moved = polish(
                     self.vm,
                     self.K,
@@ -428,8 +431,9 @@ class GlobalReinit(Stage):
         if self.K is None or not isinstance(m, Image) or not isinstance(d, Image):
             return Pose.missing()
         self._frame = None
+        d64 = np.asarray(d.data, np.float64)
         if isinstance(c, Image):
-            self._frame = (c.data, np.asarray(d.data, np.float64), np.asarray(m.data) != 0)
+            self._frame = (c.data, d64, np.asarray(m.data) != 0)
         res = global_search(
             self.vm,
             self.mesh,
@@ -478,8 +482,9 @@ class GlobalReinit(Stage):
             if keep is False and prior_decided:
                 return self._refuse("twin against the prior")
             floor, confirm_below = float(self.pv["min_visible"]), float(self.pv["agree_below_visible"])
+            vis: float | None = None
             if floor > 0 or confirm_below > 0:
-                vis = visible_fraction(self.mesh, T, np.asarray(d.data, np.float64), self.K)
+                vis = visible_fraction(self.mesh, T, d64, self.K)
                 if vis < floor:
                     return self._refuse("probe mostly hidden", f"{100 * vis:.0f} % visible")
                 if vis < confirm_below and not self._previous_agrees(t, T, prev):
@@ -487,14 +492,13 @@ class GlobalReinit(Stage):
                     # basins (a quarter turn, 120 deg) that outscore their rivals by a margin: one frame
                     # is not evidence enough, two that agree are.
                     return self._refuse("half hidden, not confirmed", f"{100 * vis:.0f} % visible")
-            return self._emit(T, True)
+            return self._emit(T, True, vis)
         if keep is None:
             mode = str(self.pv["emit_undecided"])
             same_view = res.twin_pixels[0] < min_px  # none of the parts that differ faces the camera
             if mode == "never" or (mode == "symmetric" and not (self.symmetric or same_view)):
                 return self._refuse("twin undecided")
-            d32 = np.asarray(d.data, np.float64)
-            vis = visible_fraction(self.mesh, T, d32, self.K)
+            vis = visible_fraction(self.mesh, T, d64, self.K)
             if vis < float(self.pv["undecided_min_visible"]):
                 return self._refuse("twin undecided, probe mostly hidden")
             self.last_reason = "twin undecided: emitted, flagged"
@@ -502,14 +506,14 @@ class GlobalReinit(Stage):
                 f"t={t * 1e-9:.2f} s: pose emitted with its 180-degree twin undecided (twin 0; score "
                 f"{res.score:.2f}, {100 * vis:.0f} % visible): it may be half a turn off about the probe axis"
             )
-            return self._emit(T, False)
+            return self._emit(T, False, vis)
         if not keep:
             T = T @ FLIP
             score = render_score(
                 self.mesh,
                 T,
                 m.data != 0,
-                np.asarray(d.data, np.float64),
+                d64,
                 self.K,
                 color=c.data if isinstance(c, Image) else None,
             )[0]
