@@ -4,12 +4,18 @@ benches run exactly the stages (types, wiring, params) that ``mlrecon run`` runs
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import yaml
 
-DEFAULT_PIPELINE = Path(__file__).resolve().parents[1] / "pipeline.yaml"
+from mlrecon.errors import OptionError
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_PIPELINE = REPO / "pipeline.yaml"
 TRACKING_STAGES = ("segment", "track", "detect", "reinit")
 
 
@@ -67,3 +73,28 @@ def recording_mismatch(rec: Path, **expected: object) -> str:
         if not same:
             diffs.append(f"{key}={got} (wanted {want})")
     return f"{rec} was simulated with {', '.join(diffs)}" if diffs else ""
+
+
+def run_mlrecon(*args: str) -> str:
+    """Run ``python -m mlrecon ARGS`` in the repository with this interpreter; its stdout, or a
+    RuntimeError with the end of its stderr."""
+    r = subprocess.run([sys.executable, "-m", "mlrecon", *args], cwd=REPO, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"mlrecon {' '.join(args)} failed: {r.stderr.strip()[-2000:]}")
+    return r.stdout
+
+
+def given_recording(opts: dict[str, Any], name: str, **expected: object) -> Path | None:
+    """The recording ``NAME.mcap`` in the ``recordings`` folder of a bench's options ``opts`` (None without
+    the option or the file), checked to be the scan the bench asks for (``expected``: mode, seed,
+    seconds, ...): a recording of another scan is an OptionError that says what differs, never silently
+    scored as this one."""
+    if not opts.get("recordings"):
+        return None
+    rec = Path(str(opts["recordings"])) / f"{name}.mcap"
+    if not rec.is_file():
+        return None
+    why = recording_mismatch(rec, **expected)
+    if why:
+        raise OptionError(f"option recordings: {why}; pass the matching options (e.g. -o seconds=)")
+    return rec

@@ -37,7 +37,6 @@ temporary folder).
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -62,15 +61,6 @@ COMPARISONS = (
     "labels_est_vs_true_registered",
     "labels_true_vs_labels",
 )
-
-
-def _mlrecon(*args: str) -> str:
-    r = subprocess.run(
-        [sys.executable, "-m", "mlrecon", *args], cwd=REPO, capture_output=True, text=True, check=False
-    )
-    if r.returncode != 0:
-        raise RuntimeError(f"mlrecon {' '.join(args)} failed: {r.stderr.strip()[-2000:]}")
-    return r.stdout
 
 
 def _frame_error(T_est: np.ndarray, T_true: np.ndarray, ok: np.ndarray, w: int, h: int) -> dict[str, float]:
@@ -225,14 +215,14 @@ def _trial(phantom: str, seed: int, opts: dict[str, Any], workdir: Path) -> dict
             for stale in (rec, out, true_vol, pipe_vol, est_vol):
                 stale.unlink(missing_ok=True)
     if not rec.is_file():
-        _mlrecon(*sim)
+        _pipeline.run_mlrecon(*sim)
     run = ["run", str(REPO / "pipeline.yaml"), "--input", str(rec), "--output", str(out)]
     if mesh:
         run += ["--set", f"probe.mesh={mesh}"]
     if not (out.is_file() and pipe_vol.is_file()):
         est_vol.unlink(missing_ok=True)
         try:
-            _mlrecon(*run)
+            _pipeline.run_mlrecon(*run)
         except RuntimeError:
             out.unlink(missing_ok=True)  # never reuse a partial run
             pipe_vol.unlink(missing_ok=True)
@@ -244,7 +234,7 @@ def _trial(phantom: str, seed: int, opts: dict[str, Any], workdir: Path) -> dict
         (out, est_vol, "/probe/pose/refined", "/calibration/image_to_probe"),
     ):
         if not dst.is_file():
-            _mlrecon(
+            _pipeline.run_mlrecon(
                 "compound", "--input", str(src), "--out", str(dst), "--pose-channel", ch,
                 "--calibration-channel", cal, "--json",
             )  # fmt: skip

@@ -17,8 +17,6 @@ Options: ``seeds``, ``first_seed``, ``seconds``, ``resolution``, ``phantoms`` (d
 from __future__ import annotations
 
 import dataclasses
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,7 +27,6 @@ import numpy as np
 from mlrecon.cli.bench import BENCH_DIR, load_path
 from mlrecon.errors import OptionError
 
-REPO = Path(__file__).resolve().parents[1]
 _pipeline = load_path(BENCH_DIR / "_pipeline.py")
 MODES = ("linear", "back-and-forth", "spiral")
 PHANTOMS = ("A", "B", "C")
@@ -44,18 +41,11 @@ def _recording(opts: dict[str, Any], workdir: Path, mode: str, seed: int, phanto
     seconds = float(opts.get("seconds", 6))
     resolution = str(opts.get("resolution", "640x480"))
     name = scan_name(phantom, mode, seed)
-    if opts.get("recordings"):
-        rec = Path(str(opts["recordings"])) / f"{name}.mcap"
-        if rec.is_file():
-            why = _pipeline.recording_mismatch(rec, mode=mode, seed=seed, seconds=seconds, phantom=phantom)
-            if why:
-                raise OptionError(f"option recordings: {why}; pass the matching options (e.g. -o seconds=)")
-            return rec
+    given = _pipeline.given_recording(opts, name, mode=mode, seed=seed, seconds=seconds, phantom=phantom)
+    if given is not None:
+        return given
     out = workdir / f"{name}.mcap"
-    args = _pipeline.simulate_args(mode, seed, seconds, resolution, out, phantom=phantom)
-    r = subprocess.run([sys.executable, "-m", "mlrecon", *args], cwd=REPO, capture_output=True, text=True)
-    if r.returncode != 0:
-        raise RuntimeError(f"mlrecon {' '.join(args)} failed: {r.stderr.strip()[-2000:]}")
+    _pipeline.run_mlrecon(*_pipeline.simulate_args(mode, seed, seconds, resolution, out, phantom=phantom))
     return out
 
 

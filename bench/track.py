@@ -47,8 +47,6 @@ nearer the twin than the truth).
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -66,34 +64,13 @@ CHAIN_YAML = _pipeline.pipeline_subset(_pipeline.TRACKING_STAGES)
 METRICS = ("APE_mm", "ARE_deg", "MD_mm", "MRE_deg", "FDR_pct", "ADR_pct", "TD_mm")
 
 
-def _mlrecon(*args: str) -> None:
-    r = subprocess.run([sys.executable, "-m", "mlrecon", *args], cwd=REPO, capture_output=True, text=True)
-    if r.returncode != 0:
-        raise RuntimeError(f"mlrecon {' '.join(args)} failed: {r.stderr.strip()[-2000:]}")
-
-
 def simulate(
     out: Path, mode: str, seed: int, seconds: float, resolution: str, faults: str = "", probe_mesh: str = ""
 ) -> Path:
     """Simulate one bench scan into ``out`` (``probe_mesh``: an STL for ``--probe-mesh``, "" the default)."""
     args = _pipeline.simulate_args(mode, seed, seconds, resolution, out, faults)
-    _mlrecon(*args, *(["--probe-mesh", probe_mesh] if probe_mesh else []))
+    _pipeline.run_mlrecon(*args, *(["--probe-mesh", probe_mesh] if probe_mesh else []))
     return out
-
-
-def _given(opts: dict[str, Any], name: str, **expected: object) -> Path | None:
-    """The recording ``NAME.mcap`` in the ``recordings`` folder of ``opts`` (None without the option or the
-    file), checked to be the scan the bench asks for (``expected``: mode, seed, seconds, ...): a recording
-    of another scan is a ValueError that says what differs, never silently scored as this one."""
-    if not opts.get("recordings"):
-        return None
-    rec = Path(str(opts["recordings"])) / f"{name}.mcap"
-    if not rec.is_file():
-        return None
-    why = _pipeline.recording_mismatch(rec, **expected)
-    if why:
-        raise OptionError(f"option recordings: {why}; pass the matching options (e.g. -o seconds=)")
-    return rec
 
 
 def chain_yaml(wire_prior: bool = False) -> str:
@@ -126,7 +103,7 @@ def run_chain(
     sets = [a for o in overrides.split(";") if o.strip() for a in ("--set", o.strip())]
     if probe_mesh:
         sets += ["--set", f"probe.mesh={Path(probe_mesh).resolve()}"]
-    _mlrecon("run", str(yaml), "--input", str(rec), "--output", str(out), *sets)
+    _pipeline.run_mlrecon("run", str(yaml), "--input", str(rec), "--output", str(out), *sets)
     return out
 
 
@@ -365,7 +342,7 @@ def _accuracy(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
     for mode in dict.fromkeys(m for m, _s in pairs):
         runs = []
         for seed in (s for m, s in pairs if m == mode):
-            given = _given(
+            given = _pipeline.given_recording(
                 opts,
                 f"{mode}_{seed}",
                 mode=mode,
@@ -453,7 +430,7 @@ def _recovery(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
         if only is not None and seed not in only:
             continue
         name = f"fault_{fault}_{seed}"
-        given = _given(
+        given = _pipeline.given_recording(
             opts,
             name,
             mode="linear",

@@ -105,7 +105,8 @@ def test_bench_track_refuses_given_recordings_of_another_scan(tmp_path: Path) ->
     track = load_path(BENCH_DIR / "track.py")
     _kept(tmp_path / "linear_5.mcap", mode="linear", seed="5", seconds="6.0", resolution="640x480", faults="")
     opts = {"recordings": str(tmp_path)}
-    assert track._given(opts, "linear_5", mode="linear", seed=5, seconds=6.0) == tmp_path / "linear_5.mcap"
-    assert track._given(opts, "linear_6", mode="linear", seed=6, seconds=6.0) is None  # absent: simulated
+    given = track._pipeline.given_recording  # the lookup bench track uses
+    assert given(opts, "linear_5", mode="linear", seed=5, seconds=6.0) == tmp_path / "linear_5.mcap"
+    assert given(opts, "linear_6", mode="linear", seed=6, seconds=6.0) is None  # absent: simulated
     with pytest.raises(ValueError, match=r"seconds=6.0 \(wanted 10.0\)"):
-        track._given(opts, "linear_5", mode="linear", seed=5, seconds=10.0)
+        given(opts, "linear_5", mode="linear", seed=5, seconds=10.0)
