@@ -122,7 +122,8 @@ def test_mlrecon_run_on_simulated_camera(tmp_path: Path, capsys: pytest.CaptureF
         "    params: {seconds: 0.5, resolution: 96x72, seed: 2}\n"
     )
     out = tmp_path / "out.mcap"
-    assert main(["run", str(g), "--output", str(out), "--json"]) == 0
+    # --no-input: a checkout where the quickstart has simulated recordings/default.mcap would replay it
+    assert main(["run", str(g), "--no-input", "--output", str(out), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["exit_code"] == 0
     topics = {t for t, _, _ in read(out)}
