@@ -74,6 +74,13 @@ def test_defaults(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     (tmp_path / "recordings").mkdir()
     make_recording(tmp_path / "recordings" / "default.mcap", n=2)
     assert default_input(Path("other.yaml")) == Path("recordings/default.mcap")
+    # a graph whose source stage writes every channel it reads runs on its own, default or not
+    own_graph = PIPE.replace("inputs: {in: /x}", "inputs: {in: /v}").replace("{out: /y}", "{out: /w}")
+    own = write(tmp_path, own_graph)
+    assert default_input(own) is None
+    assert default_input(write(tmp_path, PIPE, "needs.yaml")) == Path("recordings/default.mcap")  # reads /x
+    assert main(["run", str(own), "--output", str(tmp_path / "own.mcap")]) == 0
+    assert digests(tmp_path / "own.mcap").keys() == {"/v", "/w"}
     assert default_output(Path("pipeline.yaml"), Path("x/rec.mcap")) == Path("recordings/rec.out.mcap")
     assert default_output(Path("a/pipe.yaml"), None) == Path("out/pipe.mcap")
 

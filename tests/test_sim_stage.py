@@ -122,8 +122,9 @@ def test_mlrecon_run_on_simulated_camera(tmp_path: Path, capsys: pytest.CaptureF
         "    params: {seconds: 0.5, resolution: 96x72, seed: 2}\n"
     )
     out = tmp_path / "out.mcap"
-    # --no-input: a checkout where the quickstart has simulated recordings/default.mcap would replay it
-    assert main(["run", str(g), "--no-input", "--output", str(out), "--json"]) == 0
+    # no --no-input: the source stage feeds the graph, so a recordings/default.mcap (the quickstart's) is not
+    # replayed
+    assert main(["run", str(g), "--output", str(out), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["exit_code"] == 0
     topics = {t for t, _, _ in read(out)}

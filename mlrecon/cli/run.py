@@ -20,12 +20,19 @@ DEFAULT_PIPELINE = Path("pipeline.yaml")
 EXIT_SIGNAL: dict[int, int] = {int(signal.SIGINT): 130, int(signal.SIGTERM): 143}
 
 
-def default_input(pipeline: Path) -> Path | None:
-    """The recording ``mlrecon run`` replays when no ``--input`` is given: ``recordings/default.mcap``,
-    simulated on first use when the pipeline is the default one; for another pipeline, that file if it
-    exists, else none (a graph with a source stage then runs on its own)."""
-    from mlrecon.cli.run_report import DEFAULT_RECORDING, ensure_default_recording
+def default_input(pipeline: Path, sets: list[str] | tuple[str, ...] = ()) -> Path | None:
+    """The recording ``mlrecon run`` replays when no ``--input`` is given.
 
+    None for a graph whose stages write every channel it reads (its source stages feed it: it runs on its
+    own, as a ``ros2 launch`` of a camera driver does, whatever recordings lie about); otherwise
+    ``recordings/default.mcap``, simulated on first use when the pipeline is the default one, and for
+    another pipeline that file if it exists, else None (the graph's check then says which input has no
+    writer)."""
+    from mlrecon.cli.run_report import DEFAULT_RECORDING, ensure_default_recording
+    from mlrecon.runtime.validate import check
+
+    if pipeline.is_file() and check(pipeline, sets, {})[0] is not None:
+        return None
     if DEFAULT_RECORDING.is_file():
         return DEFAULT_RECORDING
     if pipeline.resolve() == DEFAULT_PIPELINE.resolve():
@@ -209,7 +216,7 @@ def _run(args: argparse.Namespace) -> int:
             else "no such pipeline file"
         )
         raise UserError(f"{pipeline}: {what}" + ("" if args.pipeline else " (give PIPELINE)"))
-    input_path: Path | None = None if args.no_input else (args.input or default_input(pipeline))
+    input_path: Path | None = None if args.no_input else (args.input or default_input(pipeline, args.sets))
     if args.input is not None and not args.input.is_file():
         what = (
             "is not a regular file, expected an MCAP recording"
