@@ -12,7 +12,8 @@ record: all
 stages:
   - name: segment
     uses: segment.reference          # or segment.sam2 with user-supplied SAM 2 ONNX files
-    inputs: {color: /camera/color, depth: /camera/depth, calibration: /camera/calibration}
+    inputs: {color: /camera/color, depth: /camera/depth, calibration: /camera/calibration,
+             pose: /probe/pose/raw}   # the tracked pose's box picks the probe's piece of the mask
     outputs: {mask: /probe/mask}
 
   - name: track

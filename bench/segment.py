@@ -16,7 +16,6 @@ Options: ``seeds``, ``first_seed``, ``seconds``, ``resolution``, ``phantoms`` (d
 
 from __future__ import annotations
 
-import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -61,13 +60,12 @@ def score_masks(rec: Path, grow_px: int, downsample: int = 2, cadence_s: float =
     """
     from mlrecon.io.mcap_io import read
     from mlrecon.render.mesh import make_linear_probe
-    from mlrecon.stages.segment import render_references
-    from mlrecon.track.appearance import ReferenceAppearance, SegmentParams
+    from mlrecon.stages.segment import render_references, segment_params_for
+    from mlrecon.track.appearance import ReferenceAppearance
 
     mesh = make_linear_probe()
-    size = float(np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0)))
-    params = SegmentParams(object_size_m=size)
-    model = ReferenceAppearance(render_references(mesh, 2), dataclasses.replace(params, grow_px=grow_px))
+    params = segment_params_for(mesh, grow_px=grow_px)
+    model = ReferenceAppearance(render_references(mesh, 2), params)
     topics = ["/camera/color", "/camera/depth", "/camera/calibration", "/truth/probe_mask"]
     frames: dict[str, dict[int, np.ndarray]] = {t: {} for t in topics[:2] + topics[3:]}
     K: np.ndarray | None = None

@@ -18,6 +18,7 @@ from mlrecon.stages.segment import Sam2Segmenter
 from mlrecon.stages.track import FoundationPoseTrackStage
 from mlrecon.track import foundationpose as fpm
 from mlrecon.track import sam2 as sam
+from mlrecon.track.projection import projected_box
 from mlrecon.track.testscene import TestScene
 
 F32 = TensorProto.FLOAT
@@ -170,7 +171,7 @@ def test_sam2_stage_prompts_with_projected_pose(sam_files: tuple[Path, Path], tm
     st.process("pose", 1, Pose(f.T_C_P))
     st.process("depth", 2, Image(f.depth, "32FC1"))
     m2 = list(st.process("color", 2, Image(f.color, "rgb8")))[0].payload.data > 0
-    b = sam.projected_box(sc.probe.vertices, f.T_C_P, sc.K, sc.width, sc.height)
+    b = projected_box(sc.probe.vertices, f.T_C_P, sc.K, sc.width, sc.height)
     assert b is not None
     pb = np.zeros_like(m2)
     pb[int(np.ceil(b[1])) : int(b[3]) + 1, int(np.ceil(b[0])) : int(b[2]) + 1] = True

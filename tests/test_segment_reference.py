@@ -7,13 +7,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from mlrecon.render.mesh import make_linear_probe
-from mlrecon.runtime.messages import CameraInfo, Image
+from mlrecon.runtime.messages import CameraInfo, Image, Pose
 from mlrecon.runtime.stage import StageConfigError, StageContext
 from mlrecon.stages.segment import ReferenceSegmenter, render_references
 from mlrecon.track.appearance import ReferenceAppearance, SegmentParams, color_features, fit_plane_ransac
-from mlrecon.track.testscene import TestScene
+from mlrecon.track.testscene import Frame, TestScene
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -167,3 +168,101 @@ def test_a_speckled_dark_surface_does_not_outgrow_the_probe() -> None:
 def test_the_stage_passes_grow_px_to_the_model(tmp_path: Path) -> None:
     assert _stage(tmp_path).model.p.grow_px == SegmentParams().grow_px > 0
     assert _stage(tmp_path, grow_px=0).model.p.grow_px == 0
+
+
+def test_the_tracked_pose_picks_the_probe_over_a_larger_probe_coloured_surface(tmp_path: Path) -> None:
+    """A probe-coloured surface above the table larger than the probe (phantom B's dark front face beside
+    a hand-covered probe) is the largest piece; with a recent tracked pose the piece in the pose's
+    projected box is the probe instead (as segment.sam2's prompt box), and a stale or missing pose leaves
+    the largest piece."""
+    rng = np.random.default_rng(3)
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.01, np.array([0.1, 0.2, 0.0])), rng)
+    color, depth = f.color.copy(), f.depth.copy()
+    H, W = f.mask.shape
+    vs, us = np.nonzero(f.mask)
+    rows = slice(H - 44, H - 4) if vs.mean() < H / 2 else slice(4, 44)
+    face = np.zeros_like(f.mask)
+    face[rows, 4 : 4 + int(2 * f.mask.sum() / 40)] = True
+    assert not (face & f.mask).any()
+    color[face] = np.median(f.color[f.mask], axis=0).astype(np.uint8)
+    depth[face] = f.depth[face] - 0.03  # 3 cm above the table
+
+    def mask_at(t: int, pose: Pose | None, t_pose: int = 0) -> np.ndarray:
+        st = _stage(tmp_path)
+        st.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
+        if pose is not None:
+            st.process("pose", t_pose, pose)
+        list(st.process("color", t, Image(color, "rgb8")))
+        (out,) = st.process("depth", t, Image(depth, "32FC1"))
+        return np.asarray(out.payload.data > 0)
+
+    second = 10**9 // 3
+    largest = mask_at(second, None)
+    assert (largest & face).sum() > 0.5 * face.sum() and (largest & f.mask).sum() < 0.2 * f.mask.sum()
+    anchored = mask_at(second, Pose(f.T_C_P), t_pose=0)
+    assert _iou(anchored, f.mask) > 0.6 and not (anchored & face).any()
+    assert (mask_at(3 * second, Pose(f.T_C_P), t_pose=0) & face).sum() > 0.5 * face.sum()  # 1 s old
+    assert (mask_at(second, Pose.missing(), t_pose=0) & face).sum() > 0.5 * face.sum()
+
+
+def _paint(f: Frame, region: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``f``'s colour and depth with ``region`` painted in the probe's median colour, 3 cm above the
+    surface there (a dark surface of the phantom that passes the colour and height tests)."""
+    color, depth = f.color.copy(), f.depth.copy()
+    color[region] = np.median(f.color[f.mask], axis=0).astype(np.uint8)
+    depth[region] = f.depth[region] - 0.03
+    return color, depth
+
+
+def test_pieces_that_cannot_be_one_probe_are_left_out() -> None:
+    """A probe-coloured strip beside the probe, within the probe's size of it in the image but wide across
+    it (phantom B's front face below a hand-covered probe), does not fit one probe together with the probe:
+    it is left out; without the probe's dimensions it is kept."""
+    rng = np.random.default_rng(4)
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.01, np.array([0.1, 0.2, 0.0])), rng)
+    vs, us = np.nonzero(f.mask)
+    strip = np.zeros_like(f.mask)
+    top = vs.max() + 12 if vs.mean() < sc.height / 2 else vs.min() - 18
+    u0 = max(int(us.mean()) - 90, 0)
+    strip[top : top + 6, u0 : u0 + 180] = True  # 16 cm wide at 0.5 m
+    assert not (strip & f.mask).any()
+    color, depth = _paint(f, strip)
+    dims = tuple(float(x) for x in sc.probe.vertices.max(0) - sc.probe.vertices.min(0))
+    size = float(np.linalg.norm(dims))
+    kept = ReferenceAppearance(render_references(sc.probe), SegmentParams(object_size_m=size))
+    assert (kept.segment(color, depth, sc.K) & strip).sum() > 0.5 * strip.sum()
+    fit = ReferenceAppearance(
+        render_references(sc.probe),
+        SegmentParams(object_size_m=size, object_dims_m=dims),  # type: ignore[arg-type]
+    )
+    m = fit.segment(color, depth, sc.K)
+    assert not (m & strip).any() and _iou(m, f.mask) > 0.6
+
+
+def test_the_mask_follows_the_probe_rather_than_a_larger_surface() -> None:
+    """A probe-coloured surface a little larger than the probe's largest piece, far from it, appearing after
+    the first frame: the piece nearest the last mask stays the probe (``follow_px``); with ``follow_px`` 0
+    the largest wins, and so does a surface over twice the followed piece (``follow_min_fraction``: the
+    last mask, unconfirmed by a pose, may have been the wrong surface)."""
+    rng = np.random.default_rng(5)
+    sc = TestScene()
+    f = sc.render(sc.probe_pose_W(0.0, 0.01, np.array([0.1, 0.2, 0.0])), rng)
+    H, W = f.mask.shape
+    vs, us = np.nonzero(f.mask)
+    lab, _ = ndimage.label(f.mask)
+    piece = int(np.bincount(lab.ravel())[1:].max())  # the probe's largest piece (the hand splits it)
+    rows = slice(H - 64, H - 4) if vs.mean() < H / 2 else slice(4, 64)
+    for follow, area, on_probe in ((8, 1.2, True), (0, 1.2, False), (8, 2.5, False)):
+        face = np.zeros_like(f.mask)
+        face[rows, 4 : 4 + int(area * piece / 60)] = True
+        assert not (face & f.mask).any()
+        color, depth = _paint(f, face)
+        model = ReferenceAppearance(
+            render_references(sc.probe), SegmentParams(object_size_m=0.05, follow_px=follow)
+        )
+        assert _iou(model.segment(f.color, f.depth, sc.K), f.mask) > 0.6
+        m = model.segment(color, depth, sc.K)
+        assert (_iou(m, f.mask) > 0.6) == on_probe, (follow, area)
+        assert (not (m & face).any()) == on_probe, (follow, area)

@@ -49,6 +49,14 @@ def render_references(mesh: Mesh, n: int = 2, size: int = 320) -> list[tuple[np.
     return out
 
 
+def segment_params_for(mesh: Mesh, **kw: Any) -> SegmentParams:
+    """``SegmentParams(**kw)`` sized for ``mesh``: its bounding-box diagonal (``object_size_m``) and
+    dimensions (``object_dims_m``), in metres."""
+    dims = mesh.vertices.max(0) - mesh.vertices.min(0)
+    d0, d1, d2 = (float(x) for x in dims)
+    return SegmentParams(object_size_m=float(np.linalg.norm(dims)), object_dims_m=(d0, d1, d2), **kw)
+
+
 def load_image(path: Path, what: str) -> np.ndarray:
     """Read a reference image or mask (.npy, or .png / .jpg through Pillow where installed)."""
     if not path.is_file():
@@ -78,6 +86,11 @@ class ReferenceSegmenter(Stage):
         "color": InputPort(Image, "RGB frames (rgb8)", cadence_hz=3.0),
         "depth": InputPort(Image, "depth (32FC1, metres), same log times as color"),
         "calibration": InputPort(CameraInfo, "camera intrinsics"),
+        "pose": InputPort(
+            Pose,
+            "tracked pose T_C_P: the probe is the piece in its projected box (as segment.sam2's prompt)",
+            optional=True,
+        ),
     }
     outputs = {"mask": OutputPort(Image, "probe mask (mono8, 0/255)")}
     params = {
@@ -97,6 +110,13 @@ class ReferenceSegmenter(Stage):
             "probe-coloured pixels without depth or above the table (the opening's edges); 0 = off",
             min=0,
         ),
+        "pose_max_age_s": Param(
+            float,
+            0.5,
+            "a tracked pose anchors the mask (its projected box picks the probe's piece) for this long, s",
+            min=0.0,
+        ),
+        "box_margin_px": Param(float, 10.0, "margin around the pose's projected box, pixels", min=0.0),
     }
 
     def setup(self) -> None:
@@ -120,32 +140,49 @@ class ReferenceSegmenter(Stage):
                 refs.append((img.astype(np.uint8), m))
         else:
             refs = render_references(mesh, int(self.pv["n_references"]))
-        p = SegmentParams(
+        p = segment_params_for(
+            mesh,
             prior=float(self.pv["prior"]),
             min_height_m=float(self.pv["min_height_m"]),
             use_depth=bool(self.pv["use_depth"]),
             d_min=float(self.pv["d_min"]),
             d_max=float(self.pv["d_max"]),
             grow_px=int(self.pv["grow_px"]),
-            object_size_m=float(np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0))),
         )
         try:
             self.model = ReferenceAppearance(refs, p, seed=int(self.context.rng.integers(1 << 31)))
         except ValueError as e:
             raise StageConfigError(f"reference_masks: {e}") from None
         self.K: np.ndarray | None = None
+        self.mesh = mesh
+        self.pose: tuple[int, Pose] | None = None  # the latest tracked pose and its log time
         self.depths = TimeBuffer(8)
         self.pending: dict[int, Image] = {}
 
-    def segment(self, color: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """(H, W) uint8 0/255 mask of one frame."""
+    def anchor_box(self, t: int, width: int, height: int) -> np.ndarray | None:
+        """The projected box (x0, y0, x1, y1, pixels of a ``width`` x ``height`` frame) of the latest valid
+        tracked pose if it is at most ``pose_max_age_s`` older than log time ``t`` (ns), else None."""
+        from mlrecon.track.projection import projected_box
+
+        if self.pose is None or self.K is None:
+            return None
+        tp, pose = self.pose
+        if not pose.valid or abs(t - tp) * 1e-9 > float(self.pv["pose_max_age_s"]):
+            return None
+        T = np.asarray(pose.T, float)
+        return projected_box(self.mesh.vertices, T, self.K, width, height, float(self.pv["box_margin_px"]))
+
+    def segment(self, color: np.ndarray, depth: np.ndarray, box: np.ndarray | None = None) -> np.ndarray:
+        """(H, W) uint8 0/255 mask of one frame; ``box`` (x0, y0, x1, y1) in its pixels, optional: where
+        the tracked pose expects the probe (:meth:`anchor_box`)."""
         s = int(self.pv["downsample"])
         H, W = color.shape[:2]
         K = None
         if self.K is not None:
             K = self.K.copy()
             K[:2] /= s  # pixel centres at integers: u_small = u / s
-        m = self.model.segment(color[::s, ::s], depth[::s, ::s], K)
+        small_box = None if box is None else np.asarray(box, float) / s
+        m = self.model.segment(color[::s, ::s], depth[::s, ::s], K, small_box)
         if s > 1:
             m = np.repeat(np.repeat(m, s, axis=0), s, axis=1)[:H, :W]
             if m.shape != (H, W):
@@ -159,12 +196,16 @@ class ReferenceSegmenter(Stage):
         if c is None or not isinstance(d, Image):
             return []
         del self.pending[t]
-        return [Out("mask", t, Image(self.segment(c.data, d.data), "mono8", c.frame_id or "camera"))]
+        box = self.anchor_box(t, c.data.shape[1], c.data.shape[0])
+        return [Out("mask", t, Image(self.segment(c.data, d.data, box), "mono8", c.frame_id or "camera"))]
 
     def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
         t = log_time_ns
         if port == "calibration":
             self.K = np.asarray(payload.K, float)
+            return []
+        if port == "pose":
+            self.pose = (t, payload)
             return []
         if port == "depth":
             self.depths.put(t, payload)
@@ -208,11 +249,10 @@ class Sam2Segmenter(Stage):
             self.context.resolve_path(self.pv["encoder"]), self.context.resolve_path(self.pv["decoder"])
         )
         self.mesh = probe_mesh_from_context(self.context)
-        p = SegmentParams(
-            object_size_m=float(np.linalg.norm(self.mesh.vertices.max(0) - self.mesh.vertices.min(0)))
-        )
         self.reference = ReferenceAppearance(
-            render_references(self.mesh), p, seed=int(self.context.rng.integers(1 << 31))
+            render_references(self.mesh),
+            segment_params_for(self.mesh),
+            seed=int(self.context.rng.integers(1 << 31)),
         )
         self.K: np.ndarray | None = None
         self.size = (0, 0)
@@ -222,7 +262,8 @@ class Sam2Segmenter(Stage):
 
     def prompt_box(self, color: np.ndarray, depth: np.ndarray) -> np.ndarray | None:
         """The prompt box (x0, y0, x1, y1) for one frame (see the class docstring)."""
-        from mlrecon.track.sam2 import mask_box, projected_box
+        from mlrecon.track.projection import projected_box
+        from mlrecon.track.sam2 import mask_box
 
         H, W = color.shape[:2]
         m = float(self.pv["box_margin_px"])

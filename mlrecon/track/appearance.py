@@ -8,8 +8,8 @@ live frames themselves (all pixels of the first frame, then the pixels away from
 learning rate). A live pixel is probe when its posterior ``pi h_f / (pi h_f + (1 - pi) h_b)`` exceeds one
 half; the depth cue keeps only pixels with valid depth in range that stand above the dominant plane of the
 scene (the table) by ``min_height_m``; the mask is cleaned by an opening; the largest connected component
-is kept with the others whose centroids lie within the object's projected size of it (a probe cut in two
-by the hand).
+(or, given the tracked pose's projected box, the one with most pixels in it) is kept with the others whose
+centroids lie within the object's projected size of it (a probe cut in two by the hand).
 """
 
 from __future__ import annotations
@@ -121,6 +121,18 @@ class SegmentParams:
     object_size_m : float
         The probe's size (m, its bounding-box diagonal): pieces whose centroid lies within its projected
         size of the largest component's are the same probe (split by the hand); 0 = the largest only.
+    object_dims_m : tuple of float, optional
+        The probe's bounding-box dimensions (m, any order). The pieces kept must fit the probe together:
+        their 3D points' two largest extents along their principal axes at most the probe's bounding-box
+        diagonal and the diagonal of its two smaller sides, plus ``fit_margin_m`` (a probe-coloured
+        surface beside the probe, phantom B's front face below a hand-covered probe, spreads the pieces
+        across); None = no such test.
+    fit_margin_m : float
+        Margin of that test for depth noise and edge pixels (m).
+    follow_px : int
+        Without a tracked pose's box, the piece with most pixels within this many pixels of the last
+        mask is the probe rather than the largest (0 = the largest), if it has at least
+        ``follow_min_fraction`` of the largest piece's pixels.
     """
 
     prior: float = 0.1
@@ -134,6 +146,60 @@ class SegmentParams:
     open_iterations: int = 1
     grow_px: int = 8
     object_size_m: float = 0.0
+    object_dims_m: tuple[float, float, float] | None = None
+    fit_margin_m: float = 0.01
+    follow_px: int = 8
+    follow_min_fraction: float = 0.5
+
+
+def _extents(points: np.ndarray) -> np.ndarray:
+    """(2,) the two largest robust extents (2nd to 98th percentile, m) of (N, 3) points along their
+    principal axes."""
+    c = points - points.mean(axis=0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    q = c @ vt[:2].T
+    lo, hi = np.percentile(q, [2, 98], axis=0)
+    return np.asarray(hi - lo)
+
+
+def _fitting_pieces(
+    lab: np.ndarray,
+    anchor: int,
+    keep: list[int],
+    sizes: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    dims_m: tuple[float, float, float],
+    margin_m: float = 0.01,
+    max_points: int = 300,
+) -> list[int]:
+    """The pieces of ``keep`` (labels in ``lab``) that fit one probe with the ``anchor`` piece: added
+    largest first while the 3D points of all the pieces taken so far have their two largest extents
+    (:func:`_extents`) within the probe's bounding-box diagonal and the diagonal of its two smaller sides
+    (``dims_m``) plus ``margin_m``."""
+    d = np.sort(np.asarray(dims_m, float))
+    limit = np.array([np.linalg.norm(d), np.hypot(d[0], d[1])]) + margin_m
+    rng = np.random.default_rng(0)
+
+    def points(i: int) -> np.ndarray:
+        v, u = np.nonzero(lab == i)
+        z = depth[v, u].astype(np.float64)
+        ok = z > 0
+        v, u, z = v[ok], u[ok], z[ok]
+        if len(z) > max_points:
+            j = rng.choice(len(z), max_points, replace=False)
+            v, u, z = v[j], u[j], z[j]
+        return np.column_stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+
+    taken = [anchor]
+    pts = points(anchor)
+    for i in sorted((k for k in keep if k != anchor), key=lambda k: -sizes[k - 1]):
+        p = points(i)
+        both = np.concatenate([pts, p])
+        if len(both) >= 3 and np.all(_extents(both) <= limit):
+            taken.append(i)
+            pts = both
+    return taken
 
 
 class ReferenceAppearance:
@@ -196,7 +262,13 @@ class ReferenceAppearance:
         h = ((uu - K[0, 2]) / K[0, 0] * zf) * n[0] + ((vv - K[1, 2]) / K[1, 1] * zf) * n[1] + zf * n[2] - d
         return valid & (h > self.p.min_height_m)
 
-    def segment(self, rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray | None) -> np.ndarray:
+    def segment(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray | None,
+        K: np.ndarray | None,
+        anchor_box: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Segment the probe in one frame.
 
         Parameters
@@ -207,6 +279,10 @@ class ReferenceAppearance:
             (H, W) metres (0 = no data); None skips the depth cue.
         K : ndarray or None
             (3, 3) intrinsics (needed for the depth cue).
+        anchor_box : ndarray, optional
+            (4,) image box (x0, y0, x1, y1) in pixels where the probe is expected (the tracked pose's
+            projected box): the component with the most pixels in it, rather than the largest, is the
+            probe, where any has pixels in it.
 
         Returns
         -------
@@ -219,17 +295,23 @@ class ReferenceAppearance:
         if self.h_bg is None:
             # first frame: a background model from the whole frame, then one from outside a first mask
             self._update_background(rgb, None)
-            first = self._segment(rgb, depth, K)
+            first = self._segment(rgb, depth, K, anchor_box)
             self.h_bg = None
             self._update_background(
                 rgb, ndimage.binary_dilation(first, iterations=4) if first.any() else None
             )
-        m = self._segment(rgb, depth, K)
+        m = self._segment(rgb, depth, K, anchor_box)
         self._update_background(rgb, ndimage.binary_dilation(m, iterations=4) if m.any() else None)
         self.last_mask = m
         return m
 
-    def _segment(self, rgb: np.ndarray, depth: np.ndarray | None, K: np.ndarray | None) -> np.ndarray:
+    def _segment(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray | None,
+        K: np.ndarray | None,
+        anchor_box: np.ndarray | None = None,
+    ) -> np.ndarray:
         colour = self.probability(rgb) > self.p.threshold
         grow = colour
         m = colour
@@ -246,6 +328,25 @@ class ReferenceAppearance:
             return np.zeros_like(m)
         sizes = np.bincount(lab.ravel())[1:]
         big = int(np.argmax(sizes)) + 1
+        # where the probe is expected, if anywhere: the tracked pose's projected box, else the last mask
+        # (the probe moves a few pixels between checks); the piece with most pixels there is the probe,
+        # however large a probe-coloured surface elsewhere is (phantom B's dark front face outsized the
+        # probe under the hand, and the detector then took the face's centroid for the probe's)
+        expect, least = None, self.p.min_area_px
+        if anchor_box is not None:
+            x0, y0, x1, y1 = np.asarray(anchor_box, float)
+            expect = np.zeros(m.shape, bool)
+            expect[int(max(y0, 0)) : int(y1) + 1, int(max(x0, 0)) : int(x1) + 1] = True
+        elif self.p.follow_px and self.last_mask is not None and self.last_mask.shape == m.shape:
+            expect = ndimage.binary_dilation(self.last_mask, iterations=self.p.follow_px)
+            # unconfirmed by a pose, the last mask may have been the wrong surface: a piece much larger
+            # than the one it leads to takes over
+            least = max(least, int(self.p.follow_min_fraction * sizes[big - 1]))
+        if expect is not None:
+            inside = np.bincount(lab[expect], minlength=n + 1)[1:]
+            ok = np.nonzero((inside > 0) & (sizes >= least))[0]
+            if ok.size:
+                big = int(ok[np.argmax(inside[ok])]) + 1
         if sizes[big - 1] < self.p.min_area_px:
             return np.zeros_like(m)
         # keep the largest component and the pieces close enough to be the same probe (split by the
@@ -262,6 +363,10 @@ class ReferenceAppearance:
             close = np.linalg.norm(cen - cen[big - 1], axis=1) <= r_px
             min_piece = 1 if self.p.grow_px else self.p.min_area_px
             keep = list(idx[close & (sizes >= min_piece)])
+            if self.p.object_dims_m is not None:
+                keep = _fitting_pieces(
+                    lab, big, keep, sizes, np.asarray(depth), K, self.p.object_dims_m, self.p.fit_margin_m
+                )
         m = np.isin(lab, keep)
         if self.p.grow_px:
             # geodesic dilation within `grow`, of the kept components only: restores the edges the

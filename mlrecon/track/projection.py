@@ -1,5 +1,6 @@
 """Pinhole projection of camera-frame points and the measured depth under them, shared by the tracker's
-depth term (:mod:`mlrecon.track.icg`) and the attached surface (:mod:`mlrecon.track.attached`)."""
+depth term (:mod:`mlrecon.track.icg`) and the attached surface (:mod:`mlrecon.track.attached`), and the
+image box of a model at a pose (the segmenters' prompt and anchor)."""
 
 from __future__ import annotations
 
@@ -96,3 +97,22 @@ def splat_depth(
         has = c_ > 0.5 / size**2
         z[has] = s_[has] / c_[has]
     return z, (r0, c0)
+
+
+def projected_box(
+    vertices: np.ndarray, T_C_M: np.ndarray, K: np.ndarray, width: int, height: int, margin_px: float = 0.0
+) -> np.ndarray | None:
+    """Image box (x0, y0, x1, y1) of the model's bounding-box corners at pose T_C_M; None if not in front."""
+    lo, hi = vertices.min(0), vertices.max(0)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    p = corners @ T_C_M[:3, :3].T + T_C_M[:3, 3]
+    if np.any(p[:, 2] <= 1e-3):
+        return None
+    uv = (p @ K.T)[:, :2] / p[:, 2:3]
+    x0, y0 = uv.min(0) - margin_px
+    x1, y1 = uv.max(0) + margin_px
+    x0, x1 = np.clip([x0, x1], 0, width - 1)
+    y0, y1 = np.clip([y0, y1], 0, height - 1)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return np.array([x0, y0, x1, y1], float)
