@@ -19,6 +19,7 @@ import dataclasses
 import numpy as np
 from scipy import ndimage
 
+from mlrecon.track.divergence import backproject_mask
 from mlrecon.track.frame_check import blank_color
 
 CHROMA_BINS = 32
@@ -171,25 +172,23 @@ def _fitting_pieces(
     K: np.ndarray,
     dims_m: tuple[float, float, float],
     margin_m: float = 0.01,
+    d_range: tuple[float, float] = (0.1, 2.0),
     max_points: int = 300,
 ) -> list[int]:
     """The pieces of ``keep`` (labels in ``lab``) that fit one probe with the ``anchor`` piece: added
     largest first while the 3D points of all the pieces taken so far have their two largest extents
     (:func:`_extents`) within the probe's bounding-box diagonal and the diagonal of its two smaller sides
-    (``dims_m``) plus ``margin_m``."""
+    (``dims_m``) plus ``margin_m``; the points are the pieces' pixels with depth in ``d_range`` (m), at
+    most ``max_points`` of each."""
     d = np.sort(np.asarray(dims_m, float))
     limit = np.array([np.linalg.norm(d), np.hypot(d[0], d[1])]) + margin_m
     rng = np.random.default_rng(0)
 
     def points(i: int) -> np.ndarray:
-        v, u = np.nonzero(lab == i)
-        z = depth[v, u].astype(np.float64)
-        ok = z > 0
-        v, u, z = v[ok], u[ok], z[ok]
-        if len(z) > max_points:
-            j = rng.choice(len(z), max_points, replace=False)
-            v, u, z = v[j], u[j], z[j]
-        return np.column_stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+        p = backproject_mask(lab == i, depth, K, d_range[0], d_range[1]).astype(np.float64)
+        if len(p) > max_points:
+            p = p[rng.choice(len(p), max_points, replace=False)]
+        return np.asarray(p)
 
     taken = [anchor]
     pts = points(anchor)
@@ -365,7 +364,15 @@ class ReferenceAppearance:
             keep = list(idx[close & (sizes >= min_piece)])
             if self.p.object_dims_m is not None:
                 keep = _fitting_pieces(
-                    lab, big, keep, sizes, np.asarray(depth), K, self.p.object_dims_m, self.p.fit_margin_m
+                    lab,
+                    big,
+                    keep,
+                    sizes,
+                    np.asarray(depth),
+                    K,
+                    self.p.object_dims_m,
+                    self.p.fit_margin_m,
+                    (self.p.d_min, self.p.d_max),
                 )
         m = np.isin(lab, keep)
         if self.p.grow_px:
