@@ -209,3 +209,29 @@ def test_detector_twin_test(tmp_path: Path, with_color: bool) -> None:
     assert second.distance_m < second.threshold_m  # the centroids agree: only the twin test saw it
     # the count starts again after a right pose
     assert not run(6, twin).diverged and not run(7, f.T_C_P).diverged and not run(8, twin).diverged
+
+
+def test_held_poses_keep_a_gap_for_the_backfill() -> None:
+    """With a backfill window the missing poses of a gap wait for the next re-initialisation, which
+    replaces those it could fill; a failed re-initialisation keeps the gap; gap poses older than the
+    window go out as missing; the order of release is always the order of time."""
+    h = HeldPoses(max_hold_ns=2, backfill_ns=10)
+    T = np.eye(4)
+    assert h.add(1, Pose(T)) == []
+    assert _times(h.verdict(2, diverged=True)) == []  # 1 marked missing, held for the backfill
+    for t in (3, 4, 5):
+        assert h.add(t, Pose.missing(), gap=True) == []
+    assert h.reinit(2, Pose.missing()) == []  # the search failed: the gap stays held
+    assert h.gap_before(5) == [4, 3, 2, 1]
+    assert h.add(6, Pose.missing(), gap=True) == []
+    out = h.reinit(6, Pose(T), filled={4: Pose(T), 5: Pose(T)})
+    assert _times(out) == [(1, False), (2, False), (3, False), (4, True), (5, True), (6, True)]
+    # a gap longer than the window: its oldest poses go out, missing, as the window passes them
+    for t in range(7, 20):
+        out = h.add(t, Pose.missing(), gap=True)
+    assert _times(out) == [(9, False)] and h.gap_before(20)[-1] == 10
+    assert [t for t, _ in _times(h.flush())] == list(range(10, 20))
+    # without a window the gap goes out as before
+    plain = HeldPoses(max_hold_ns=2)
+    plain.add(1, Pose.missing(), gap=True)
+    assert _times(plain.add(3, Pose.missing(), gap=True)) == [(1, False)]

@@ -9,7 +9,10 @@ Both follow the same protocol with the divergence detector and the re-initialise
   divergence are marked missing", paper.md); the pose at the divergence itself is released once the
   re-initialised pose fed back from ``reinit.global`` arrives (that pose, or missing if the search failed);
 * a pose older than ``max_hold_s`` is released as it is (so a graph without a detector still flows), and
-  everything still held is released at the end of the stream.
+  everything still held is released at the end of the stream;
+* with ``backfill_s`` the missing poses of a gap (no pose, or marked missing by a divergence) are held
+  with their frames for up to that long, and the next re-initialised pose fills them by tracking the
+  frames backwards (``track.icg``; docs/tracking.md, "Backfill").
 """
 
 from __future__ import annotations
@@ -68,46 +71,84 @@ def contour_refined_view_model(
 
 
 class HeldPoses:
-    """Poses held back until a divergence verdict covers them (see the module docstring)."""
+    """Poses held back until a divergence verdict covers them (see the module docstring).
 
-    def __init__(self, max_hold_ns: int) -> None:
+    With ``backfill_ns`` > 0 the missing poses of a gap (the tracker had none, or a divergence marked them
+    missing) are held up to that long, so that a re-initialised pose can fill them by tracking backwards
+    (:meth:`reinit`); poses are always released in time order."""
+
+    def __init__(self, max_hold_ns: int, backfill_ns: int = 0) -> None:
         self.max_hold_ns = max_hold_ns
-        self.pending: list[tuple[int, Pose]] = []
+        self.backfill_ns = backfill_ns
+        self.pending: list[tuple[int, Pose, bool]] = []  # (log time, pose, in a gap)
         self.awaiting_reinit: int | None = None
 
-    def add(self, t: int, pose: Pose) -> list[Out]:
-        self.pending.append((t, pose))
+    def add(self, t: int, pose: Pose, gap: bool = False) -> list[Out]:
+        self.pending.append((t, pose, self.backfill_ns > 0 and gap and not pose.valid))
         # release what is too old (no verdict came)
         if self.awaiting_reinit is None:
-            return self._release(lambda ti: ti <= t - self.max_hold_ns, None)
-        return []
+            return self._release(lambda ti: ti <= t - self.max_hold_ns, None, now=t)
+        return self._release(lambda ti: False, None, now=t)
 
-    def _release(self, cond: Any, as_missing: Any) -> list[Out]:
-        out, keep = [], []
-        for ti, p in self.pending:
-            if cond(ti):
-                out.append(
-                    Out("tracked", ti, Pose.missing(p.frame_id) if as_missing and as_missing(ti) else p)
-                )
+    def _release(self, cond: Any, as_missing: Any, now: int | None = None) -> list[Out]:
+        """Release the pending poses from the oldest on while ``cond(t)`` holds; given ``now`` (a log
+        time), gap poses are held for the backfill instead until they are older than its window.
+        ``as_missing(t)`` marks them missing."""
+        out = []
+        while self.pending:
+            ti, p, gap = self.pending[0]
+            if gap and self.backfill_ns > 0 and now is not None:
+                go = ti <= now - self.backfill_ns
             else:
-                keep.append((ti, p))
-        self.pending = keep
+                go = bool(cond(ti))
+            if not go:
+                break
+            self.pending.pop(0)
+            out.append(Out("tracked", ti, Pose.missing(p.frame_id) if as_missing and as_missing(ti) else p))
         return out
 
     def verdict(self, t: int, diverged: bool) -> list[Out]:
-        """A check at ``t``: release t' < t as missing (diverged) or t' <= t as they are (consistent)."""
+        """A check at ``t``: release t' < t as missing (diverged) or t' <= t as they are (consistent).
+        With backfilling, a divergence marks t' < t missing and holds them for the re-initialisation."""
         if diverged:
             self.awaiting_reinit = t
+            if self.backfill_ns > 0:
+                self.pending = [
+                    (ti, Pose.missing(p.frame_id) if ti < t else p, gap or ti < t)
+                    for ti, p, gap in self.pending
+                ]
+                return self._release(lambda ti: False, None, now=t)
             return self._release(lambda ti: ti < t, lambda ti: True)
         return self._release(lambda ti: ti <= t, None)
 
-    def reinit(self, t: int, pose: Pose) -> list[Out]:
-        """The re-initialised pose for the divergence at ``t`` replaces the held pose at ``t``."""
-        self.pending = [(ti, pose if ti == t else p) for ti, p in self.pending]
-        if not any(ti == t for ti, _ in self.pending):
-            self.pending.append((t, pose))
+    def gap_before(self, t: int) -> list[int]:
+        """Log times of the held gap poses just before ``t``, latest first (up to the first pose that is
+        not one)."""
+        times = []
+        for ti, _p, gap in reversed(self.pending):
+            if ti >= t:
+                continue
+            if not gap:
+                break
+            times.append(ti)
+        return times
+
+    def reinit(self, t: int, pose: Pose, filled: dict[int, Pose] | None = None) -> list[Out]:
+        """The re-initialised pose for the divergence at ``t`` replaces the held pose at ``t``, and
+        ``filled`` (log time -> pose, from tracking backwards) the held gap poses before it. A failed
+        re-initialisation (``pose`` missing) with backfilling keeps the gap held."""
+        filled = filled or {}
+        failed = self.backfill_ns > 0 and not pose.valid
+        self.pending = [
+            (ti, pose, failed) if ti == t else (ti, filled.get(ti, p), gap and ti not in filled)
+            for ti, p, gap in self.pending
+        ]
+        if not any(ti == t for ti, _, _ in self.pending):
+            self.pending.append((t, pose, failed))
             self.pending.sort(key=lambda x: x[0])
         self.awaiting_reinit = None
+        if failed:
+            return self._release(lambda ti: False, None, now=t)
         return self._release(lambda ti: ti <= t, None)
 
     def flush(self) -> list[Out]:
@@ -137,6 +178,13 @@ class TrackerStage(Stage):
     common_params = {
         "hold_for_checks": Param(bool, True, "hold poses until the divergence verdict covering them"),
         "max_hold_s": Param(float, 1.0, "release a held pose after this long without a verdict, s", min=0.0),
+        "backfill_s": Param(
+            float,
+            10.0,
+            "hold the missing poses of a gap this long, s, so that the next re-initialised pose fills them "
+            "by tracking backwards (0: off; the gap's frames are kept: about 1.5 MB each at 640x480)",
+            min=0.0,
+        ),
     }
 
     def setup(self) -> None:
@@ -144,8 +192,26 @@ class TrackerStage(Stage):
         self.size: tuple[int, int] | None = None
         self.colors = TimeBuffer(8)
         self.depths = TimeBuffer(8)
-        self.held = HeldPoses(int(self.pv["max_hold_s"] * 1e9))
+        self.backfill_ns = int(float(self.pv["backfill_s"]) * 1e9) if self.pv["hold_for_checks"] else 0
+        self.held = HeldPoses(int(self.pv["max_hold_s"] * 1e9), self.backfill_ns)
+        self.gap_frames: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # held frames, depth as float16
         self.last_frame_t: int | None = None
+        self.backfilled = 0  # poses filled by tracking backwards
+
+    def backfill(
+        self,
+        T: np.ndarray,
+        color: np.ndarray,
+        depth: np.ndarray,
+        frames: list[tuple[int, np.ndarray, np.ndarray]],
+    ) -> dict[int, Pose]:
+        """Poses for ``frames`` ((log time, colour, depth), latest first, all before the frame ``color`` /
+        ``depth`` whose pose is ``T``), tracked backwards from ``T``; {} where the tracker cannot."""
+        return {}
+
+    def is_tracking(self) -> bool:
+        """Whether the tracker has a pose to go on from (a gap otherwise)."""
+        return True
 
     # subclasses implement these three
     def track_frame(self, t: int, color: np.ndarray, depth: np.ndarray) -> Pose:
@@ -179,10 +245,33 @@ class TrackerStage(Stage):
         out = [Out("raw", t, pose), *extras]
         kept = Pose.missing(pose.frame_id) if uncertain and pose.valid else pose
         if self.pv["hold_for_checks"]:
-            out += self.held.add(t, kept)
+            if self.backfill_ns > 0:
+                self.gap_frames[t] = (c.data, np.asarray(d.data, np.float16))
+            out += self._released(self.held.add(t, kept, gap=not self.is_tracking()))
         else:
             out.append(Out("tracked", t, kept))
         return out
+
+    def _released(self, out: list[Out]) -> list[Out]:
+        """``out``, after dropping the kept frames of the poses it releases and of all earlier ones."""
+        if self.gap_frames and out:
+            last = max(o.log_time_ns for o in out)
+            for k in [k for k in self.gap_frames if k <= last]:
+                del self.gap_frames[k]
+        return out
+
+    def _fill(
+        self, t: int, T: np.ndarray, color: np.ndarray | None, depth: np.ndarray | None
+    ) -> dict[int, Pose]:
+        """Backward poses for the held gap just before the re-initialisation at ``t``."""
+        if self.backfill_ns <= 0 or color is None or depth is None:
+            return {}
+        frames = [(ti, *self.gap_frames[ti]) for ti in self.held.gap_before(t) if ti in self.gap_frames]
+        if not frames:
+            return {}
+        filled = self.backfill(T, color, depth, [(ti, c, np.asarray(d, np.float32)) for ti, c, d in frames])
+        self.backfilled += sum(p.valid for p in filled.values())
+        return {ti: p for ti, p in filled.items() if p.valid}
 
     def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
         t = log_time_ns
@@ -199,20 +288,26 @@ class TrackerStage(Stage):
         if port == "divergence":
             if payload.diverged:
                 self.stop_tracking()
-            return self.held.verdict(t, bool(payload.diverged)) if self.pv["hold_for_checks"] else []
+            if not self.pv["hold_for_checks"]:
+                return []
+            return self._released(self.held.verdict(t, bool(payload.diverged)))
         if port == "reinit":
+            filled: dict[int, Pose] = {}
             if payload.valid:
                 c, d = self.colors.get(t), self.depths.get(t)
-                self.reset_to(
-                    np.asarray(payload.T, float),
-                    c.data if isinstance(c, Image) else None,
-                    d.data if isinstance(d, Image) else None,
-                )
-            return self.held.reinit(t, payload) if self.pv["hold_for_checks"] else []
+                color = c.data if isinstance(c, Image) else None
+                depth = d.data if isinstance(d, Image) else None
+                self.reset_to(np.asarray(payload.T, float), color, depth)
+                filled = self._fill(t, np.asarray(payload.T, float), color, depth)
+            return self._released(self.held.reinit(t, payload, filled)) if self.pv["hold_for_checks"] else []
         return []
 
     def finish(self) -> Iterable[Out]:
-        return self.held.flush()
+        if self.backfilled:
+            self.context.log(
+                f"stage {self.name!r}: {self.backfilled} missing poses filled by tracking backwards"
+            )
+        return self._released(self.held.flush())
 
 
 @register_stage("track.icg")
@@ -431,6 +526,45 @@ class ICGTrackStage(TrackerStage):
     def stop_tracking(self) -> None:
         if self.tracker is not None:
             self.tracker.lose()
+
+    def is_tracking(self) -> bool:
+        return self.tracker is not None and self.tracker.tracking
+
+    def backfill(
+        self,
+        T: np.ndarray,
+        color: np.ndarray,
+        depth: np.ndarray,
+        frames: list[tuple[int, np.ndarray, np.ndarray]],
+    ) -> dict[int, Pose]:
+        """A second tracker, reset at the re-initialised pose on its frame, tracks ``frames`` backwards
+        (latest first) until a frame's pose is not valid or turns faster than ``max_rotation_speed_dps``
+        (after ``speed_gate_after_frames``)."""
+        if self.K is None:
+            return {}
+        tr = ICGTracker(self.vm, self.K, self.cfg)
+        tr.reset(T, color, depth)
+        max_speed = np.radians(float(self.pv["max_rotation_speed_dps"]))
+        out: dict[int, Pose] = {}
+        t_prev: int | None = None
+        for k, (ti, c, d) in enumerate(frames):
+            if blank_color(c) or tr.T is None:
+                continue
+            T_prev = tr.T.copy()
+            dt = 1.0 / 30.0 if t_prev is None else min(max((t_prev - ti) * 1e-9, 1e-3), 0.5)
+            res = tr.track(c, d, dt)
+            if not res.valid:
+                break
+            settled = k >= int(self.pv["speed_gate_after_frames"])
+            if (
+                max_speed > 0
+                and settled
+                and rotation_angle(T_prev[:3, :3].T @ res.T[:3, :3]) > max_speed * dt
+            ):
+                break
+            out[ti] = Pose(res.T)
+            t_prev = ti
+        return out
 
 
 @register_stage("track.foundationpose")
