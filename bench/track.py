@@ -26,7 +26,10 @@ Options (``-o KEY=VALUE``):
   is back in time and either the detector fired or every tracked pose of the fault window was right
   (``tracking_lost`` false); ``not_right_in_fault_s`` says how long the fault window went without a right
   pose (a tracker that follows a rapid motion a few frames late, without losing the probe, has a
-  fraction of a second there and no alarm: not passed by this rule).
+  fraction of a second there and no alarm: not passed by this rule). Recovery is live tracking coming
+  back, so this mode runs the chain with ``track.backfill_s=0``: a backfilled pose (docs/tracking.md,
+  "Backfill") is right, but it comes out only after the re-initialisation that made it, not when the
+  probe is visible again. ``-o set=track.backfill_s=...`` overrides it.
 
 Other options: ``seconds``, ``seeds``, ``trials``, ``first_seed`` (default 100: seeds unlike the tests'),
 ``resolution`` (default 640x480), ``alarm_mm`` / ``alarm_deg`` (5, 5: a right pose), ``keep=DIR`` (keep the
@@ -456,7 +459,7 @@ def _recovery(opts: dict[str, Any], workdir: Path) -> dict[str, Any]:
             workdir / f"{name}.out.mcap",
             workdir,
             _flag(opts, "prior"),
-            str(opts.get("set", "")),
+            ";".join(["track.backfill_s=0", str(opts.get("set", ""))]),
             str(opts.get("probe_mesh", "")),
         )
         events = json.loads(read_metadata(rec)["scene"].get("fault_events", "[]"))
