@@ -60,3 +60,21 @@ def test_a_reinitialised_pose_fills_the_gap_before_it(tmp_path: Path, backfill_s
     for (t, p), f in zip(tracked[:11], frames, strict=False):
         dtr, drot = pose_difference(np.asarray(p.T), f.T_C_P)
         assert dtr < 0.002 and drot < 2.0, (t // dt, dtr, drot)
+
+
+def test_live_runs_do_not_backfill_unless_asked(tmp_path: Path) -> None:
+    """Live and realtime runs keep the tracker on the camera: no backward pass unless ``backfill_live``."""
+
+    def stage(**params: object) -> ICGTrackStage:
+        p = {k: v.default for k, v in ICGTrackStage.params.items()} | {
+            "n_views": 20,
+            "n_points": 20,
+            **params,
+        }
+        st = ICGTrackStage(p, StageContext("track", np.random.default_rng(0), cache_dir=tmp_path, live=True))
+        st.setup()
+        return st
+
+    assert _stage(tmp_path).backfill_ns > 0
+    assert stage().backfill_ns == 0
+    assert stage(backfill_live=True).backfill_ns == int(ICGTrackStage.params["backfill_s"].default * 1e9)

@@ -185,6 +185,12 @@ class TrackerStage(Stage):
             "by tracking backwards (0: off; the gap's frames are kept: about 1.5 MB each at 640x480)",
             min=0.0,
         ),
+        "backfill_live": Param(
+            bool,
+            False,
+            "backfill in live and realtime modes too (the backward pass holds the tracker for about 13 ms a "
+            "frame of the gap, so camera frames are dropped meanwhile)",
+        ),
     }
 
     def setup(self) -> None:
@@ -192,7 +198,8 @@ class TrackerStage(Stage):
         self.size: tuple[int, int] | None = None
         self.colors = TimeBuffer(8)
         self.depths = TimeBuffer(8)
-        self.backfill_ns = int(float(self.pv["backfill_s"]) * 1e9) if self.pv["hold_for_checks"] else 0
+        on = bool(self.pv["hold_for_checks"]) and (not self.context.live or bool(self.pv["backfill_live"]))
+        self.backfill_ns = int(float(self.pv["backfill_s"]) * 1e9) if on else 0
         self.held = HeldPoses(int(self.pv["max_hold_s"] * 1e9), self.backfill_ns)
         self.gap_frames: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # held frames, depth as float16
         self.last_frame_t: int | None = None
