@@ -60,6 +60,21 @@ def test_a_reinitialised_pose_fills_the_gap_before_it(tmp_path: Path, backfill_s
     for (t, p), f in zip(tracked[:11], frames, strict=False):
         dtr, drot = pose_difference(np.asarray(p.T), f.T_C_P)
         assert dtr < 0.002 and drot < 2.0, (t // dt, dtr, drot)
+    # a pose the evidence does not pin ends the backward pass: with a tiny limit on the rotation std
+    # nothing is filled
+    strict = _stage(tmp_path, backfill_s=backfill_s, backfill_max_sigma_deg=1e-3)
+    strict.process("calibration", 0, CameraInfo(sc.K, sc.width, sc.height))
+    T_next = frames[11].T_C_P
+    assert (
+        strict.backfill(T_next, frames[11].color, frames[11].depth, [(0, frames[10].color, frames[10].depth)])
+        == {}
+    )
+    assert (
+        len(
+            st.backfill(T_next, frames[11].color, frames[11].depth, [(0, frames[10].color, frames[10].depth)])
+        )
+        == 1
+    )
 
 
 def test_live_runs_do_not_backfill_unless_asked(tmp_path: Path) -> None:

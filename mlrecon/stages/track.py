@@ -434,6 +434,13 @@ class ICGTrackStage(TrackerStage):
             "raw but is released on tracked as missing (0 = release all)",
             min=0.0,
         ),
+        "backfill_max_sigma_deg": Param(
+            float,
+            3.0,
+            "the backward pass of a backfill stops where the motion filter's rotation std exceeds this, deg "
+            "(the probe too hidden to pin the pose; no check covers the backward poses)",
+            min=0.0,
+        ),
     }
 
     outputs = {
@@ -545,8 +552,9 @@ class ICGTrackStage(TrackerStage):
         frames: list[tuple[int, np.ndarray, np.ndarray]],
     ) -> dict[int, Pose]:
         """A second tracker, reset at the re-initialised pose on its frame, tracks ``frames`` backwards
-        (latest first) until a frame's pose is not valid or turns faster than ``max_rotation_speed_dps``
-        (after ``speed_gate_after_frames``)."""
+        (latest first) until a frame's pose is not valid, its rotation std is over
+        ``backfill_max_sigma_deg`` or it turns faster than ``max_rotation_speed_dps`` (after
+        ``speed_gate_after_frames``)."""
         if self.K is None:
             return {}
         tr = ICGTracker(self.vm, self.K, self.cfg)
@@ -560,7 +568,10 @@ class ICGTrackStage(TrackerStage):
             T_prev = tr.T.copy()
             dt = 1.0 / 30.0 if t_prev is None else min(max((t_prev - ti) * 1e-9, 1e-3), 0.5)
             res = tr.track(c, d, dt)
-            if not res.valid:
+            if not res.valid or np.degrees(res.rotation_sigma) > float(self.pv["backfill_max_sigma_deg"]):
+                # no divergence check covers a backward pose: where the probe is too hidden to pin the
+                # pose (evaluation spiral 102: 11 % visible, the std rising past 3 deg), the backward
+                # track drifts unseen (20 mm / 45 deg by the gap's first frame)
                 break
             settled = k >= int(self.pv["speed_gate_after_frames"])
             if (
