@@ -70,6 +70,11 @@ def contour_refined_view_model(
     )
 
 
+def _camera_ok(K: np.ndarray | None) -> bool:
+    """Whether ``K`` (3, 3) is a usable camera model: finite, with positive focal lengths."""
+    return K is not None and bool(np.all(np.isfinite(K))) and K[0, 0] > 0 and K[1, 1] > 0
+
+
 class HeldPoses:
     """Poses held back until a divergence verdict covers them (see the module docstring).
 
@@ -252,7 +257,8 @@ class TrackerStage(Stage):
         out = [Out("raw", t, pose), *extras]
         kept = Pose.missing(pose.frame_id) if uncertain and pose.valid else pose
         if self.pv["hold_for_checks"]:
-            if self.backfill_ns > 0:
+            if self.backfill_ns > 0 and _camera_ok(self.K):
+                # a frame without a usable camera model stays missing: the backward pass stops there
                 self.gap_frames[t] = (c.data, np.asarray(d.data, np.float16))
             out += self._released(self.held.add(t, kept, gap=not self.is_tracking()))
         else:
@@ -271,9 +277,13 @@ class TrackerStage(Stage):
         self, t: int, T: np.ndarray, color: np.ndarray | None, depth: np.ndarray | None
     ) -> dict[int, Pose]:
         """Backward poses for the held gap just before the re-initialisation at ``t``."""
-        if self.backfill_ns <= 0 or color is None or depth is None:
+        if self.backfill_ns <= 0 or color is None or depth is None or not _camera_ok(self.K):
             return {}
-        frames = [(ti, *self.gap_frames[ti]) for ti in self.held.gap_before(t) if ti in self.gap_frames]
+        frames = []
+        for ti in self.held.gap_before(t):  # latest first, up to the first frame that was not kept
+            if ti not in self.gap_frames:
+                break
+            frames.append((ti, *self.gap_frames[ti]))
         if not frames:
             return {}
         filled = self.backfill(T, color, depth, [(ti, c, np.asarray(d, np.float32)) for ti, c, d in frames])
