@@ -93,7 +93,11 @@ class HeldPoses:
         # release what is too old (no verdict came)
         if self.awaiting_reinit is None:
             return self._release(lambda ti: ti <= t - self.max_hold_ns, None, now=t)
-        return self._release(lambda ti: False, None, now=t)
+        return self._release_expired(t)
+
+    def _release_expired(self, now: int) -> list[Out]:
+        """Release only the gap poses older than the backfill window at log time ``now`` (in order)."""
+        return self._release(lambda ti: False, None, now=now)
 
     def _release(self, cond: Any, as_missing: Any, now: int | None = None) -> list[Out]:
         """Release the pending poses from the oldest on while ``cond(t)`` holds; given ``now`` (a log
@@ -122,7 +126,7 @@ class HeldPoses:
                     (ti, Pose.missing(p.frame_id) if ti < t else p, gap or ti < t)
                     for ti, p, gap in self.pending
                 ]
-                return self._release(lambda ti: False, None, now=t)
+                return self._release_expired(t)
             return self._release(lambda ti: ti < t, lambda ti: True)
         return self._release(lambda ti: ti <= t, None)
 
@@ -153,7 +157,7 @@ class HeldPoses:
             self.pending.sort(key=lambda x: x[0])
         self.awaiting_reinit = None
         if failed:
-            return self._release(lambda ti: False, None, now=t)
+            return self._release_expired(t)
         return self._release(lambda ti: ti <= t, None)
 
     def flush(self) -> list[Out]:
@@ -218,7 +222,8 @@ class TrackerStage(Stage):
         frames: list[tuple[int, np.ndarray, np.ndarray]],
     ) -> dict[int, Pose]:
         """Poses for ``frames`` ((log time, colour, depth), latest first, all before the frame ``color`` /
-        ``depth`` whose pose is ``T``), tracked backwards from ``T``; {} where the tracker cannot."""
+        ``depth`` whose pose is ``T``), tracked backwards from ``T``: valid poses only, for the frames it
+        reached; {} where the tracker cannot."""
         return {}
 
     def is_tracking(self) -> bool:
@@ -287,8 +292,8 @@ class TrackerStage(Stage):
         if not frames:
             return {}
         filled = self.backfill(T, color, depth, [(ti, c, np.asarray(d, np.float32)) for ti, c, d in frames])
-        self.backfilled += sum(p.valid for p in filled.values())
-        return {ti: p for ti, p in filled.items() if p.valid}
+        self.backfilled += len(filled)
+        return filled
 
     def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
         t = log_time_ns
@@ -517,21 +522,27 @@ class ICGTrackStage(TrackerStage):
         self.sigma_deg = float(np.degrees(res.rotation_sigma))
         if not res.valid:
             return Pose.missing()
-        max_speed = float(self.pv["max_rotation_speed_dps"])
-        settled = self.frames_since_reset >= int(self.pv["speed_gate_after_frames"])
+        frames_since_reset = self.frames_since_reset
         self.frames_since_reset += 1
-        if max_speed > 0 and settled and T_prev is not None and self.last_tracked_t is not None:
-            # a hand-held probe does not turn by tens of degrees between two frames: such a step is the
-            # tracker jumping (typically about the probe's weakly constrained long axis), not the probe
+        if T_prev is not None and self.last_tracked_t is not None:
             dt = max((t - self.last_tracked_t) * 1e-9, 1e-3)
-            step = float(rotation_angle(T_prev[:3, :3].T @ res.T[:3, :3]))
-            if step > np.radians(max_speed) * dt:
+            if self._turns_too_fast(T_prev, res.T, dt, frames_since_reset):
                 tr.T = T_prev
                 tr.forget_motion()
                 self.rejected_steps += 1
                 return Pose.missing()
         self.last_tracked_t = t
         return Pose(res.T)
+
+    def _turns_too_fast(self, T_prev: np.ndarray, T: np.ndarray, dt: float, frames_since_reset: int) -> bool:
+        """The rotation-speed gate: whether ``T`` turns from ``T_prev`` (both (4, 4)) faster than
+        ``max_rotation_speed_dps`` over ``dt`` seconds, from the ``speed_gate_after_frames``-th frame after
+        a reset on. A hand-held probe does not turn by tens of degrees between two frames: such a step is
+        the tracker jumping (typically about the probe's weakly constrained long axis), not the probe."""
+        max_speed = float(self.pv["max_rotation_speed_dps"])
+        if max_speed <= 0 or frames_since_reset < int(self.pv["speed_gate_after_frames"]):
+            return False
+        return float(rotation_angle(T_prev[:3, :3].T @ T[:3, :3])) > np.radians(max_speed) * dt
 
     def frame_extras(self, t: int) -> tuple[list[Out], bool]:
         if not np.isfinite(self.sigma_deg):
@@ -569,7 +580,6 @@ class ICGTrackStage(TrackerStage):
             return {}
         tr = ICGTracker(self.vm, self.K, self.cfg)
         tr.reset(T, color, depth)
-        max_speed = np.radians(float(self.pv["max_rotation_speed_dps"]))
         out: dict[int, Pose] = {}
         t_prev: int | None = None
         for k, (ti, c, d) in enumerate(frames):
@@ -583,12 +593,7 @@ class ICGTrackStage(TrackerStage):
                 # pose (evaluation spiral 102: 11 % visible, the std rising past 3 deg), the backward
                 # track drifts unseen (20 mm / 45 deg by the gap's first frame)
                 break
-            settled = k >= int(self.pv["speed_gate_after_frames"])
-            if (
-                max_speed > 0
-                and settled
-                and rotation_angle(T_prev[:3, :3].T @ res.T[:3, :3]) > max_speed * dt
-            ):
+            if self._turns_too_fast(T_prev, res.T, dt, k):
                 break
             out[ti] = Pose(res.T)
             t_prev = ti
