@@ -362,6 +362,14 @@ class ICGTrackStage(TrackerStage):
             "probe and the hand holding it, and one frame's coarse pass could turn a right pose by 8 degrees",
             min=0.5,
         ),
+        "region_robust_c": Param(
+            float,
+            1.0,
+            "Cauchy kernel width of the region term's lines, in each line's standard deviations (0: off): "
+            "lines that latched onto the hand's outline beside the probe instead of the probe's edge no "
+            "longer turn the pose",
+            min=0.0,
+        ),
         "depth_sigma_m": Param(float, 0.002, "depth measurement noise, metres", min=1e-5),
         "occlusion_m": Param(
             float, 0.01, "measurement this far in front of the model = occluder, m", min=0.0
@@ -479,6 +487,7 @@ class ICGTrackStage(TrackerStage):
             region_scales_px=tuple(
                 min(float(x), float(self.pv["region_max_scale_px"])) for x in ICGConfig.region_scales_px
             ),
+            region_robust_c=float(self.pv["region_robust_c"]),
             depth_sigma_m=float(self.pv["depth_sigma_m"]),
             occlusion_m=float(self.pv["occlusion_m"]),
             min_valid_fraction=float(self.pv["min_valid_fraction"]),

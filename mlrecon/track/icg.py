@@ -71,6 +71,11 @@ class ICGConfig:
     small pose errors of many frames out instead of following them: with 0.5 s the hand model followed
     the pose and the turn about the probe axis drifted by 3-7 degrees over 20 s scans with most of the
     probe under the hand; a much longer one keeps a re-initialised pose's error as long).
+    ``region_robust_c``: each correspondence line's weight is divided by ``1 + (z / c)^2`` (a Cauchy
+    kernel), z its residual in units of its own standard deviation, re-weighted at every Gauss-Newton
+    iteration (0: off). A line whose posterior latched onto the outline of the hand around the probe
+    rather than the probe's own edge sits several deviations off, and without the kernel a few such
+    lines on one side turn the pose frame after frame.
     ``drop_occluded_lines``: the region term drops the
     correspondence lines that cross a surface nearer than the probe (a finger over its edge) within
     ``occluder_reach_px`` pixels of the contour point (the probe's depth there: its sparse surface points,
@@ -85,6 +90,7 @@ class ICGConfig:
     depth_sigma_m: float = 0.002
     region_sigma_min_px: float = 1.0
     region_weight: float = 0.2
+    region_robust_c: float = 0.0
     use_region: bool = True
     occlusion_m: float = 0.004
     tikhonov_rot: float = 10.0
@@ -250,6 +256,31 @@ class ColorHistograms:
         b = self.bins(rgb)
         f, g = self.fg[b], self.bg[b]
         return f / (f + g)
+
+
+def region_weights(r: np.ndarray, w: np.ndarray, weight: float, c: float) -> np.ndarray:
+    """Robust weights of region-term lines.
+
+    Parameters
+    ----------
+    r : ndarray
+        (N,) residuals, pixels: each projected contour point's offset from its line's posterior mean.
+    w : ndarray
+        (N,) the lines' weights, ``weight / var`` (var the posterior's variance, pixels^2).
+    weight : float
+        The region term's weight (``ICGConfig.region_weight``).
+    c : float
+        Cauchy kernel width in standard deviations; 0 returns ``w`` unchanged.
+
+    Returns
+    -------
+    ndarray
+        (N,) ``w / (1 + (z / c)^2)`` with ``z = r / sqrt(var)``.
+    """
+    if c <= 0:
+        return w
+    z = r * np.sqrt(w / weight)
+    return w / (1.0 + (z / c) ** 2)
 
 
 def line_pixels(
@@ -687,8 +718,9 @@ class ICGTracker:
                         r = np.sum(e0r * (x - c0r), axis=1) - mur
                         Jx = projection_jacobian(self.K, pc)  # (N, 2, 6)
                         J = np.einsum("ni,nij->nj", e0r, Jx)
-                        H += (J * wr[:, None]).T @ J
-                        g += (J * wr[:, None]).T @ r
+                        w = region_weights(r, wr, cfg.region_weight, cfg.region_robust_c)
+                        H += (J * w[:, None]).T @ J
+                        g += (J * w[:, None]).T @ r
                 if n_d == 0 and n_r == 0:
                     break
                 H_probe = H.copy()  # the probe's own evidence, without what it learned of the hand
