@@ -29,9 +29,10 @@ Dice >= 0.85 and ASD < 1 mm). ``pass_all`` is the paper's protocol (``est_vs_tru
 
 Options (``-o KEY=VALUE``): ``trials`` (3; quick 1), ``first_seed`` (700), ``phantoms`` (A,B,C),
 ``resolution`` (640x480), ``mode_A`` / ``seconds_A`` etc. (override the plan), ``probe_mesh`` (an STL for
-simulator and pipeline), ``keep=DIR`` (work there and keep the recordings and volumes; outputs already there
-are reused, so a second run only re-evaluates), ``workdir=DIR`` (scratch, emptied per trial; default a
-temporary folder).
+simulator and pipeline), ``set`` (``KEY=VALUE;KEY=VALUE``: ``--set`` overrides for the pipeline's run, as
+in ``bench track``), ``keep=DIR`` (work there and keep the recordings and volumes; outputs already there
+are reused, so a second run only re-evaluates: give each ``set`` its own folder), ``workdir=DIR``
+(scratch, emptied per trial; default a temporary folder).
 """
 
 from __future__ import annotations
@@ -219,6 +220,7 @@ def _trial(phantom: str, seed: int, opts: dict[str, Any], workdir: Path) -> dict
     run = ["run", str(REPO / "pipeline.yaml"), "--input", str(rec), "--output", str(out)]
     if mesh:
         run += ["--set", f"probe.mesh={mesh}"]
+    run += [a for o in str(opts.get("set", "")).split(";") if o.strip() for a in ("--set", o.strip())]
     if not (out.is_file() and pipe_vol.is_file()):
         est_vol.unlink(missing_ok=True)
         try:

@@ -21,6 +21,7 @@ from mlrecon.track.icg import (
     depth_system,
     line_pixels,
     projection_jacobian,
+    region_weights,
 )
 from mlrecon.track.projection import splat_depth
 from mlrecon.track.testscene import TestScene, cover_probe
@@ -271,6 +272,46 @@ def test_region_lines_across_a_finger_are_dropped(probe_vm) -> None:  # type: ig
     mean_d, ok_d, crosses_d = result[True]
     assert not np.any(ok_d & crosses_d)
     assert abs(np.median(mean_d[ok_d])) < 0.5 and np.sum(ok_d) > 0.5 * np.sum(ok)
+
+
+def test_region_weights_are_a_cauchy_kernel_in_line_deviations() -> None:
+    var = np.array([1.0, 4.0, 4.0, 1.0])
+    w = 0.2 / var
+    r = np.array([0.0, 2.0, 6.0, 5.0])  # 0, 1, 3 and 5 of each line's standard deviations
+    rw = region_weights(r, w, 0.2, 1.0)
+    assert rw == pytest.approx(w / np.array([1.0, 2.0, 10.0, 26.0]))
+    assert region_weights(r, w, 0.2, 0.0) is w
+
+
+def test_robust_region_lines_ignore_an_outline_beside_the_probe(probe_vm) -> None:  # type: ignore[no-untyped-def]
+    """Something the colour model calls probe just outside one edge (the hand's outline around the
+    probe): the lines on that side find their contour up to 6 px out and pull the pose sideways; with
+    ``region_robust_c`` those lines weigh little and the pose stays. On the clean frame both agree."""
+    rng = np.random.default_rng(7)
+    sc = TestScene(hand=False)
+    f = sc.render(sc.probe_pose_W(0.0, 0.0, np.array([0.0, 0.2, 0.0])), rng)
+    vv, uu = np.nonzero(f.mask)
+    outside = ndimage.distance_transform_edt(~f.mask)
+    a_u, a_v = np.mean(uu), np.mean(vv)
+    d_u, d_v = np.linalg.svd(np.column_stack([uu - a_u, vv - a_v]), full_matrices=False)[2]
+    V, U = np.mgrid[: f.mask.shape[0], : f.mask.shape[1]]
+    along = (U - a_u) * d_u[0] + (V - a_v) * d_u[1]
+    side = (U - a_u) * d_v[0] + (V - a_v) * d_v[1]
+    length = np.ptp((uu - a_u) * d_u[0] + (vv - a_v) * d_u[1])
+    band = (outside >= 1) & (outside <= 6) & (side > 0) & (np.abs(along) < 0.3 * length)
+    assert band.sum() > 300
+    color = f.color.copy()
+    color[band] = np.median(f.color[f.mask], axis=0)
+    moved = {}
+    for c in (0.0, 1.0):
+        for name, img in (("band", color), ("clean", f.color)):
+            tr = ICGTracker(probe_vm, sc.K, ICGConfig(occlusion_m=0.01, region_robust_c=c))
+            tr.reset(f.T_C_P, f.color)
+            res = tr.track(img, f.depth, 1 / 30)
+            moved[c, name] = float(np.linalg.norm(centred_deviation(res.T, f.T_C_P, probe_vm.center)[:3]))
+    assert moved[0.0, "band"] > 0.0008  # about 1.5 mm
+    assert moved[1.0, "band"] < 0.3 * moved[0.0, "band"]
+    assert moved[0.0, "clean"] < 0.0003 and moved[1.0, "clean"] < 0.0003
 
 
 def test_contour_points_from_a_finer_rendering_lie_nearer_the_silhouette(tmp_path: Path) -> None:
