@@ -52,7 +52,7 @@ def stage_config(**over: Any) -> ICGConfig:
         n_iterations=2,
         use_region=True,
         region_scales_px=(2.0, 2.0, 1.0, 1.0),
-        region_robust_c=1.0,
+        region_robust_c=2.0,
         depth_sigma_m=0.002,
         occlusion_m=0.01,
         min_valid_fraction=0.3,

@@ -364,7 +364,7 @@ class ICGTrackStage(TrackerStage):
         ),
         "region_robust_c": Param(
             float,
-            1.0,
+            2.0,
             "Cauchy kernel width of the region term's lines, in each line's standard deviations (0: off): "
             "lines that latched onto the hand's outline beside the probe instead of the probe's edge no "
             "longer turn the pose",
