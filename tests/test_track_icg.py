@@ -303,15 +303,16 @@ def test_robust_region_lines_ignore_an_outline_beside_the_probe(probe_vm) -> Non
     color = f.color.copy()
     color[band] = np.median(f.color[f.mask], axis=0)
     moved = {}
-    for c in (0.0, 1.0):
+    for c in (0.0, 1.0, 2.0):
         for name, img in (("band", color), ("clean", f.color)):
             tr = ICGTracker(probe_vm, sc.K, ICGConfig(occlusion_m=0.01, region_robust_c=c))
             tr.reset(f.T_C_P, f.color)
             res = tr.track(img, f.depth, 1 / 30)
             moved[c, name] = float(np.linalg.norm(centred_deviation(res.T, f.T_C_P, probe_vm.center)[:3]))
     assert moved[0.0, "band"] > 0.0008  # about 1.5 mm
-    assert moved[1.0, "band"] < 0.3 * moved[0.0, "band"]
-    assert moved[0.0, "clean"] < 0.0003 and moved[1.0, "clean"] < 0.0003
+    assert moved[1.0, "band"] < 0.2 * moved[0.0, "band"]  # about a tenth
+    assert moved[2.0, "band"] < 0.4 * moved[0.0, "band"]  # about a quarter (the stage's default)
+    assert max(moved[c, "clean"] for c in (0.0, 1.0, 2.0)) < 0.0003
 
 
 def test_contour_points_from_a_finer_rendering_lie_nearer_the_silhouette(tmp_path: Path) -> None:
@@ -347,7 +348,8 @@ def test_contour_points_from_a_finer_rendering_lie_nearer_the_silhouette(tmp_pat
 
 
 def test_the_stage_caps_the_region_terms_line_spacing(tmp_path: Path) -> None:
-    """``track.icg``'s ``region_max_scale_px`` caps the passes' sample spacings (4, 2, 1, 1 px)."""
+    """``track.icg``'s ``region_max_scale_px`` caps the passes' sample spacings (4, 2, 1, 1 px), and its
+    ``region_robust_c`` reaches the tracker's configuration."""
     from mlrecon.runtime.stage import StageContext
     from mlrecon.stages.track import ICGTrackStage
 
@@ -359,3 +361,6 @@ def test_the_stage_caps_the_region_terms_line_spacing(tmp_path: Path) -> None:
 
     assert cfg().region_scales_px == (2.0, 2.0, 1.0, 1.0)
     assert cfg(region_max_scale_px=4.0).region_scales_px == ICGConfig().region_scales_px
+    # and passes its robust kernel on (off in ICGConfig itself, which the global search uses)
+    assert cfg().region_robust_c == 2.0 and cfg(region_robust_c=0.0).region_robust_c == 0.0
+    assert ICGConfig().region_robust_c == 0.0
