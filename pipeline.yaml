@@ -21,7 +21,8 @@ stages:
     inputs: {color: /camera/color, depth: /camera/depth, calibration: /camera/calibration,
              reinit: /probe/pose/reinit, divergence: /probe/divergence}
     outputs: {tracked: /probe/pose/tracked, raw: /probe/pose/raw,    # raw: unheld, for the detector
-              uncertainty: /probe/track/uncertainty}   # the pose's rotation std, deg (plot it in Rerun)
+              uncertainty: /probe/track/uncertainty,   # the pose's rotation std, deg (plot it in Rerun)
+              backfilled: /probe/track/backfilled}     # poses filled by tracking backwards: s before the reinit
 
   - name: detect
     uses: detect.divergence

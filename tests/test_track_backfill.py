@@ -53,10 +53,15 @@ def test_a_reinitialised_pose_fills_the_gap_before_it(tmp_path: Path, backfill_s
     times = [t for t, _ in tracked]
     assert times == sorted(times) and len(set(times)) == len(times) == 14
     before = [p for t, p in tracked if t < 12 * dt]
+    marks = {o.log_time_ns: o.payload.value for o in out if o.port == "backfilled"}
     if backfill_s == 0:
-        assert not any(p.valid for p in before)
+        assert not any(p.valid for p in before) and not marks
         return
     assert all(p.valid for p in before) and st.backfilled == len(before) == 11
+    # each filled pose is marked on 'backfilled' at its own time, with how long before the
+    # re-initialisation (the 12th frame) it lies; the forward poses are not
+    assert sorted(marks) == times[:11]
+    assert [marks[t] for t in times[:11]] == pytest.approx([(12 * dt - t) * 1e-9 for t in times[:11]])
     for (t, p), f in zip(tracked[:11], frames, strict=False):
         dtr, drot = pose_difference(np.asarray(p.T), f.T_C_P)
         assert dtr < 0.002 and drot < 2.0, (t // dt, dtr, drot)

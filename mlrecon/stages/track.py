@@ -183,6 +183,11 @@ class TrackerStage(Stage):
     outputs = {
         "tracked": OutputPort(Pose, "T_C_P per frame, held until the covering divergence verdict"),
         "raw": OutputPort(Pose, "T_C_P per frame, immediately (for the divergence detector)"),
+        "backfilled": OutputPort(
+            Scalar,
+            "at the log time of each pose on 'tracked' that was filled by tracking backwards: how long "
+            "before the re-initialisation that filled it, s (such a pose had no divergence check)",
+        ),
     }
     common_params = {
         "hold_for_checks": Param(bool, True, "hold poses until the divergence verdict covering them"),
@@ -213,6 +218,7 @@ class TrackerStage(Stage):
         self.gap_frames: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # held frames, depth as float16
         self.last_frame_t: int | None = None
         self.backfilled = 0  # poses filled by tracking backwards
+        self.filled_by: dict[int, int] = {}  # log time of a filled pose -> that of its re-initialisation
 
     def backfill(
         self,
@@ -271,12 +277,22 @@ class TrackerStage(Stage):
         return out
 
     def _released(self, out: list[Out]) -> list[Out]:
-        """``out``, after dropping the kept frames of the poses it releases and of all earlier ones."""
+        """``out``, after dropping the kept frames of the poses it releases and of all earlier ones, with a
+        ``backfilled`` message beside each released pose that tracking backwards filled."""
         if self.gap_frames and out:
             last = max(o.log_time_ns for o in out)
             for k in [k for k in self.gap_frames if k <= last]:
                 del self.gap_frames[k]
-        return out
+        if not self.filled_by:
+            return out
+        marked = []
+        for o in out:
+            marked.append(o)
+            t_reinit = self.filled_by.pop(o.log_time_ns, None)
+            if o.port == "tracked" and t_reinit is not None and o.payload.valid:
+                dt = (t_reinit - o.log_time_ns) * 1e-9
+                marked.append(Out("backfilled", o.log_time_ns, Scalar(dt, "s_before_reinit")))
+        return marked
 
     def _fill(
         self, t: int, T: np.ndarray, color: np.ndarray | None, depth: np.ndarray | None
@@ -293,6 +309,7 @@ class TrackerStage(Stage):
             return {}
         filled = self.backfill(T, color, depth, [(ti, c, np.asarray(d, np.float32)) for ti, c, d in frames])
         self.backfilled += len(filled)
+        self.filled_by.update({ti: t for ti in filled})
         return filled
 
     def process(self, port: str, log_time_ns: int, payload: Any) -> Iterable[Out]:
