@@ -75,6 +75,11 @@ def recording_mismatch(rec: Path, **expected: object) -> str:
     return f"{rec} was simulated with {', '.join(diffs)}" if diffs else ""
 
 
+def set_args(overrides: str) -> list[str]:
+    """``--set`` arguments for ``mlrecon run`` from ``STAGE.PARAM=VALUE`` settings separated by ``;``."""
+    return [a for o in overrides.split(";") if o.strip() for a in ("--set", o.strip())]
+
+
 def run_mlrecon(*args: str) -> str:
     """Run ``python -m mlrecon ARGS`` in the repository with this interpreter; its stdout, or a
     RuntimeError with the end of its stderr."""

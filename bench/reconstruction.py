@@ -220,7 +220,7 @@ def _trial(phantom: str, seed: int, opts: dict[str, Any], workdir: Path) -> dict
     run = ["run", str(REPO / "pipeline.yaml"), "--input", str(rec), "--output", str(out)]
     if mesh:
         run += ["--set", f"probe.mesh={mesh}"]
-    run += [a for o in str(opts.get("set", "")).split(";") if o.strip() for a in ("--set", o.strip())]
+    run += _pipeline.set_args(str(opts.get("set", "")))
     if not (out.is_file() and pipe_vol.is_file()):
         est_vol.unlink(missing_ok=True)
         try:

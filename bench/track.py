@@ -103,7 +103,7 @@ def run_chain(
     ``;``, passed on as ``--set``; ``probe_mesh``: the chain's ``probe.mesh`` ("" the default mesh)."""
     yaml = workdir / "chain.yaml"
     yaml.write_text(chain_yaml(wire_prior))
-    sets = [a for o in overrides.split(";") if o.strip() for a in ("--set", o.strip())]
+    sets = _pipeline.set_args(overrides)
     if probe_mesh:
         sets += ["--set", f"probe.mesh={Path(probe_mesh).resolve()}"]
     _pipeline.run_mlrecon("run", str(yaml), "--input", str(rec), "--output", str(out), *sets)

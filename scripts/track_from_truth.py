@@ -27,7 +27,7 @@ from mlrecon.eval.poses import PoseSeries, interpolate_truth, pose_metrics
 from mlrecon.geometry.transforms import rotation_angle
 from mlrecon.io.mcap_io import read
 from mlrecon.render.mesh import make_linear_probe
-from mlrecon.stages.track import contour_refined_view_model
+from mlrecon.stages.track import ICGTrackStage, contour_refined_view_model, icg_config
 from mlrecon.track.frame_check import blank_color
 from mlrecon.track.icg import (
     ICGConfig,
@@ -46,28 +46,8 @@ CACHE = Path(".mlrecon-cache")
 
 
 def stage_config(**over: Any) -> ICGConfig:
-    """``ICGConfig`` as the ``track.icg`` stage builds it from its default parameters."""
-    cfg = ICGConfig(
-        n_passes=4,
-        n_iterations=2,
-        use_region=True,
-        region_scales_px=(2.0, 2.0, 1.0, 1.0),
-        region_robust_c=2.0,
-        depth_sigma_m=0.002,
-        occlusion_m=0.01,
-        min_valid_fraction=0.3,
-        min_support_fraction=0.08,
-        motion_filter=True,
-        accel_sigma_rot=float(np.radians(1000.0)),
-        accel_sigma_trans=1.0,
-        data_information_scale=1.0,
-        attached=True,
-        attached_sigma_m=0.004,
-        attached_settle_s=0.0,
-        attached_half_life_s=2.0,
-        attached_conflict_sigmas=2.0,
-        attached_conflict_frames=15,
-    )
+    """``ICGConfig`` as the ``track.icg`` stage builds it from its default parameters, with ``over``."""
+    cfg = icg_config({k: p.default for k, p in ICGTrackStage.params.items()})
     return dataclasses.replace(cfg, **over)
 
 

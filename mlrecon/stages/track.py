@@ -75,6 +75,35 @@ def _camera_ok(K: np.ndarray | None) -> bool:
     return K is not None and bool(np.all(np.isfinite(K))) and K[0, 0] > 0 and K[1, 1] > 0
 
 
+def icg_config(pv: dict[str, Any]) -> ICGConfig:
+    """The tracker's configuration from ``track.icg``'s parameter values ``pv`` (name -> value, as
+    :func:`~mlrecon.runtime.stage.param_values` gives them)."""
+    return ICGConfig(
+        n_passes=int(pv["n_passes"]),
+        n_iterations=int(pv["n_iterations"]),
+        use_region=bool(pv["use_region"]),
+        region_scales_px=tuple(
+            min(float(x), float(pv["region_max_scale_px"])) for x in ICGConfig.region_scales_px
+        ),
+        region_robust_c=float(pv["region_robust_c"]),
+        depth_sigma_m=float(pv["depth_sigma_m"]),
+        occlusion_m=float(pv["occlusion_m"]),
+        min_valid_fraction=float(pv["min_valid_fraction"]),
+        min_support_fraction=float(pv["min_support_fraction"]),
+        motion_filter=bool(pv["motion_filter"]),
+        accel_sigma_rot=float(np.radians(pv["accel_sigma_rot_dps2"])),
+        accel_sigma_trans=float(pv["accel_sigma_trans"]),
+        data_information_scale=float(pv["data_information_scale"]),
+        attached=bool(pv["attached_surface"]),
+        attached_sigma_m=float(pv["attached_sigma_m"]),
+        attached_settle_s=float(pv["attached_settle_s"]),
+        attached_seed_votes=float(pv["attached_seed_votes"]),
+        attached_half_life_s=float(pv["attached_half_life_s"]),
+        attached_conflict_sigmas=float(pv["attached_conflict_sigmas"]),
+        attached_conflict_frames=int(pv["attached_conflict_frames"]),
+    )
+
+
 class HeldPoses:
     """Poses held back until a divergence verdict covers them (see the module docstring).
 
@@ -497,30 +526,7 @@ class ICGTrackStage(TrackerStage):
         self.vm = contour_refined_view_model(
             mesh, self.context.cache_dir, int(self.pv["n_views"]), n, int(self.pv["contour_image_size"])
         )
-        self.cfg = ICGConfig(
-            n_passes=int(self.pv["n_passes"]),
-            n_iterations=int(self.pv["n_iterations"]),
-            use_region=bool(self.pv["use_region"]),
-            region_scales_px=tuple(
-                min(float(x), float(self.pv["region_max_scale_px"])) for x in ICGConfig.region_scales_px
-            ),
-            region_robust_c=float(self.pv["region_robust_c"]),
-            depth_sigma_m=float(self.pv["depth_sigma_m"]),
-            occlusion_m=float(self.pv["occlusion_m"]),
-            min_valid_fraction=float(self.pv["min_valid_fraction"]),
-            min_support_fraction=float(self.pv["min_support_fraction"]),
-            motion_filter=bool(self.pv["motion_filter"]),
-            accel_sigma_rot=float(np.radians(self.pv["accel_sigma_rot_dps2"])),
-            accel_sigma_trans=float(self.pv["accel_sigma_trans"]),
-            data_information_scale=float(self.pv["data_information_scale"]),
-            attached=bool(self.pv["attached_surface"]),
-            attached_sigma_m=float(self.pv["attached_sigma_m"]),
-            attached_settle_s=float(self.pv["attached_settle_s"]),
-            attached_seed_votes=float(self.pv["attached_seed_votes"]),
-            attached_half_life_s=float(self.pv["attached_half_life_s"]),
-            attached_conflict_sigmas=float(self.pv["attached_conflict_sigmas"]),
-            attached_conflict_frames=int(self.pv["attached_conflict_frames"]),
-        )
+        self.cfg = icg_config(self.pv)
         self.tracker: ICGTracker | None = None
         self.last_tracked_t: int | None = None
         self.rejected_steps = 0
