@@ -13,8 +13,11 @@ from mlrecon.geometry.transforms import invert, make_T, so3_exp
 from mlrecon.render.mesh import (
     Mesh,
     bounding_box_dims,
+    half_turn_axis,
     load_stl,
     make_box,
+    make_convex_probe,
+    make_frustum,
     make_linear_probe,
     merge,
     probe_frame_from_mesh,
@@ -151,6 +154,29 @@ def test_probe_frame_from_arbitrary_pose() -> None:
     moved = probe.transformed(T)
     est = probe_frame_from_mesh(moved)
     assert np.allclose(est, T, atol=1e-6)
+
+
+def test_probe_frame_sits_on_the_half_turn_axis_despite_a_notch() -> None:
+    # The moments and extents alone tilt z towards the notch (0.7 deg) and move the face centre 1.3 mm; the
+    # twin test turns a pose about z, which must map all but the notch onto itself.
+    probe = make_convex_probe()
+    rng = np.random.default_rng(5)
+    T = make_T(so3_exp(rng.normal(size=3)), rng.normal(size=3) * 0.1)
+    est = probe_frame_from_mesh(probe.transformed(T))
+    assert np.degrees(np.arccos(np.clip(est[:3, 2] @ T[:3, 2], -1, 1))) < 0.01
+    assert np.linalg.norm(est[:3, 3] - T[:3, 3]) < 2e-5  # the lens apex, on the axis
+    assert est[:3, 0] @ T[:3, 0] > 0.999  # x towards the notch
+
+
+def test_half_turn_axis_refuses_a_shape_without_one() -> None:
+    # A triangular prism turned half a turn about its axis meets itself only along lines: no fit is trusted,
+    # and the probe frame keeps the axis of its moments.
+    prism = make_frustum((0.04, 0.04), (0.04, 0.04), -0.15, 0.0, 3)
+    assert half_turn_axis(prism, np.zeros(3), np.array([0.0, 0.0, 1.0])) is None
+    # A box is symmetric about its axis: a first guess 3 deg and 2 mm off comes back onto it.
+    box = make_box((0.04, 0.02, 0.15), (0.0, 0.0, -0.075))
+    c, a = half_turn_axis(box, np.array([0.002, 0.0, 0.0]), np.array([0.05, 0.0, 1.0]))  # type: ignore[misc]
+    assert abs(a[2]) > 1 - 1e-9 and np.linalg.norm(c[:2]) < 1e-7
 
 
 def test_l14_5_probe_frame(plus_dir: Path) -> None:

@@ -326,6 +326,34 @@ def make_linear_probe(
     return merge([lens, head, handle, cable, ridge])
 
 
+def make_convex_probe(
+    face_width: float = 0.062,
+    face_thickness: float = 0.024,
+    radius: float = 0.06,
+    notch: bool = True,
+) -> Mesh:
+    """A convex-array probe unlike the default one, in {P}, metres, without colours (as an STL has none).
+
+    A lens curved along x (the array) with ``radius``, its apex at the origin and normal +z; a rectangular
+    head, an elliptical handle towards -z, a cable; and, with ``notch``, a 3 x 8 x 10 mm notch on the +x
+    side of the head, the only part that breaks the half-turn symmetry about z. For checking the chain on
+    another probe (``scripts/convex_probe_stl.py``) and the probe-frame rule on a curved face.
+    """
+    x = np.linspace(-face_width / 2, face_width / 2, 25)
+    y = np.linspace(-face_thickness / 2, face_thickness / 2, 7)
+    X, _ = np.meshgrid(x, y)
+    lens = make_grid(np.sqrt(radius**2 - X**2) - radius, x, y)
+    sag = radius - float(np.sqrt(radius**2 - (face_width / 2) ** 2))
+    w, t = face_width * 0.97, face_thickness
+    head = make_frustum((w, t), (w * 1.1, t * 1.12), -sag - 0.035, -sag, 0)
+    handle = make_frustum((w * 0.5, t), (w * 0.73, t * 1.17), -sag - 0.135, -sag - 0.035, 20)
+    cable = make_cylinder(0.006, -sag - 0.165, -sag - 0.133, 16)
+    parts = [lens, head, handle, cable]
+    if notch:
+        parts.append(make_box((0.003, 0.008, 0.010), (w * 0.55 + 0.0015, 0.0, -sag - 0.012)))
+    return merge(parts)
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Probe frame of an arbitrary mesh
 # ---------------------------------------------------------------------------------------------------------
@@ -346,6 +374,12 @@ def probe_frame_from_mesh(mesh: Mesh, end_fraction: float = 0.15) -> np.ndarray:
        probe is the side of its orientation ridge.
     4. The origin is the centre of the face: the slab's extent centre in x and y, at the mesh's extreme
        along z.
+    5. z and the origin are then moved onto the axis of the best half turn (:func:`half_turn_axis`): the
+       small parts that break a probe's symmetry (a notch, a ridge) tilt and shift the axis of steps 1-4
+       (0.7 deg and 1.3 mm for a convex probe with a 3 mm notch), and the 180-degree twin of a pose, a
+       half turn about z of {P}, must map the rest of the probe onto itself. The origin is where that axis
+       leaves the face. A fit that moves the axis by more than 10 deg or 5 mm is not trusted (steps 1-4
+       stand).
 
     Parameters
     ----------
@@ -359,6 +393,16 @@ def probe_frame_from_mesh(mesh: Mesh, end_fraction: float = 0.15) -> np.ndarray:
     ndarray
         (4, 4) rigid T_M_P; ``mesh.transformed(invert(T_M_P))`` is the mesh in {P}.
     """
+    key = (mesh.sha256(), float(end_fraction))
+    if key not in _PROBE_FRAMES:  # every stage of a chain asks, at set-up, of the same mesh
+        _PROBE_FRAMES[key] = _probe_frame(mesh, end_fraction)
+    return _PROBE_FRAMES[key].copy()
+
+
+_PROBE_FRAMES: dict[tuple[str, float], np.ndarray] = {}
+
+
+def _probe_frame(mesh: Mesh, end_fraction: float) -> np.ndarray:
     tri = mesh.triangles
     if len(tri) == 0:
         raise UserError("the probe mesh has no triangles")
@@ -408,17 +452,121 @@ def probe_frame_from_mesh(mesh: Mesh, end_fraction: float = 0.15) -> np.ndarray:
     if float(np.sum(area * ((cen - mu) @ x) ** 3)) < 0:
         x = -x
     y = np.cross(z, x)
-    R = np.stack([x, y, z], axis=1)
     # Face centre: extent centre in x and y of the vertices within 2 % of the length of the extreme.
     d = v - mu
     top = d @ z
     face = top >= top.max() - 0.02 * length
     px, py = d[face] @ x, d[face] @ y
     origin = mu + 0.5 * (px.max() + px.min()) * x + 0.5 * (py.max() + py.min()) * y + top.max() * z
+    axis_fit = half_turn_axis(mesh, origin, z, max_turn_rad=np.deg2rad(10.0), max_shift_m=0.005)
+    if axis_fit is not None:
+        # The face centre is where the symmetry axis leaves the face; x keeps its side.
+        c, z = axis_fit
+        x = x - (x @ z) * z
+        x /= np.linalg.norm(x)
+        origin = c + float(((v - c) @ z).max()) * z
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], axis=1)
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = origin
     return T
+
+
+def half_turn_axis(
+    mesh: Mesh,
+    point: np.ndarray,
+    direction: np.ndarray,
+    *,
+    n_samples: int = 20000,
+    inlier_m: float = 0.001,
+    max_turn_rad: float = 0.17,
+    max_shift_m: float = 0.005,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The axis about which a half turn maps the mesh best onto itself, near a first guess.
+
+    A linear probe is nearly symmetric under a half turn about its long axis; only small parts (a ridge, a
+    notch, the cable exit) break it. The axis found from the shape's moments and extents is tilted and
+    shifted by exactly those parts, so a half turn about it does not map the rest of the probe onto itself
+    (the tracker's 180-degree twin test then compares the pose with a displaced copy of it). This fits the
+    axis by trimmed point-to-plane alignment of the surface with its half-turned copy: the parts without a
+    counterpart (over ``inlier_m`` from the surface after the turn) are left out.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface, metres.
+    point, direction : ndarray
+        (3,) a point on the first-guess axis and its (3,) direction.
+    n_samples : int
+        Surface points sampled by area (fixed ``seed``: the same mesh gives the same axis).
+    inlier_m : float
+        Residual (metres) beyond which a turned point has no counterpart.
+    max_turn_rad, max_shift_m : float
+        A fit that turns the axis or moves it farther than this from the first guess is not trusted.
+
+    Returns
+    -------
+    (point, direction) : tuple of (3,) ndarray, or None
+        A point on the fitted axis (the foot of ``point`` on it) and its unit direction, on the side of
+        ``direction``; None where fewer than half the points have a counterpart or the fit left its bounds.
+    """
+    from scipy.spatial import cKDTree
+
+    tri = mesh.triangles
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(nrm, axis=1)
+    if len(tri) == 0 or area.sum() <= 0:
+        return None
+    rng = np.random.default_rng(seed)
+    i = rng.choice(len(tri), n_samples, p=area / area.sum())
+    s, r = np.sqrt(rng.random(n_samples)), rng.random(n_samples)
+    P = tri[i, 0] * (1 - s)[:, None] + tri[i, 1] * (s * (1 - r))[:, None] + tri[i, 2] * (s * r)[:, None]
+    N = nrm[i] / np.maximum(2 * area[i], 1e-30)[:, None]
+    tree = cKDTree(P)
+    c0, a0 = np.asarray(point, float), np.asarray(direction, float) / np.linalg.norm(direction)
+    # Two directions perpendicular to the first guess span the axis' tilt and shift.
+    e1 = np.cross(a0, [1.0, 0.0, 0.0] if abs(a0[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a0, e1)
+
+    def axis(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = a0 + q[0] * e1 + q[1] * e2
+        return c0 + q[2] * e1 + q[3] * e2, a / np.linalg.norm(a)
+
+    def turned(q: np.ndarray) -> np.ndarray:
+        c, a = axis(q)
+        return c + (P - c) @ (2.0 * np.outer(a, a) - np.eye(3))
+
+    q = np.zeros(4)
+    h = np.array([1e-4, 1e-4, 1e-5, 1e-5])
+    # The inlier band narrows once the axis is close: near edges a turned point's nearest sample may lie on
+    # the neighbouring facet, and those pairs would bias the last digits.
+    for band in (inlier_m, 0.1 * inlier_m, 0.01 * inlier_m):
+        for _ in range(15):
+            Q = turned(q)
+            _, j = tree.query(Q)
+            res = np.einsum("ij,ij->i", N[j], Q - P[j])
+            keep = np.abs(res) < band
+            if keep.mean() < (0.5 if band == inlier_m else 0.25):
+                return None
+            # Gauss-Newton on the four axis parameters, derivatives by central differences.
+            J = np.empty((int(keep.sum()), 4))
+            for k in range(4):
+                dq = np.zeros(4)
+                dq[k] = h[k]
+                Qp, Qm = turned(q + dq)[keep], turned(q - dq)[keep]
+                J[:, k] = np.einsum("ij,ij->i", N[j[keep]], Qp - Qm) / (2 * h[k])
+            step = np.linalg.lstsq(J, -res[keep], rcond=None)[0]
+            q = q + step
+            if np.all(np.abs(step) < [1e-8, 1e-8, 1e-9, 1e-9]):
+                break
+    c, a = axis(q)
+    c = c + ((c0 - c) @ a) * a  # the foot of the first guess' point on the fitted axis
+    if np.arccos(np.clip(a @ a0, -1.0, 1.0)) > max_turn_rad or np.linalg.norm(c - c0) > max_shift_m:
+        return None
+    return c, a
 
 
 def face_width_of(mesh_in_P: Mesh, depth: float = 0.003) -> float:
