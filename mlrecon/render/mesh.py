@@ -176,6 +176,19 @@ def load_stl(path: str | Path, scale: float = 1e-3) -> Mesh:
     return _weld(tri * float(scale))
 
 
+def check_probe_extent(mesh: Mesh, path: str | Path, lo_m: float = 0.02, hi_m: float = 1.0) -> None:
+    """Raise :class:`UserError` naming ``path`` unless the mesh's longest extent is ``lo_m``-``hi_m``
+    metres: an ultrasound probe is 2-100 cm long, so anything else is an STL in other units (read as
+    millimetres) or not a probe."""
+    ext = float(bounding_box_dims(mesh).max()) if len(mesh.vertices) else 0.0
+    if not lo_m <= ext <= hi_m:
+        hint = " (an STL in metres? scale it by 1000)" if ext < lo_m else " (an STL in micrometres?)"
+        raise UserError(
+            f"{path}: the probe mesh is {ext * 1e3:.3g} mm long, read as millimetres; expected a probe "
+            f"{lo_m * 1e3:.0f}-{hi_m * 1e3:.0f} mm long{hint}"
+        )
+
+
 def save_stl(path: str | Path, mesh: Mesh, scale: float = 1e3, ascii: bool = False) -> None:
     """Write ``mesh`` as STL, multiplying coordinates by ``scale`` (metres -> mm by default)."""
     tri = mesh.triangles * scale

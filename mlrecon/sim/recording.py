@@ -33,7 +33,14 @@ import numpy as np
 import mlrecon
 from mlrecon.errors import UserError
 from mlrecon.geometry.transforms import invert, make_T, so3_exp
-from mlrecon.render.mesh import Mesh, face_width_of, load_stl, make_linear_probe, probe_frame_from_mesh
+from mlrecon.render.mesh import (
+    Mesh,
+    check_probe_extent,
+    face_width_of,
+    load_stl,
+    make_linear_probe,
+    probe_frame_from_mesh,
+)
 from mlrecon.runtime.messages import Calibration, CameraInfo, Image, Pose, Scalar, Text, Volume
 from mlrecon.sim.bmode import UltrasoundConfig, label_echo, synthesize, tissue_scatterers
 from mlrecon.sim.camera import ColorNoiseModel, DepthNoiseModel, astra2_intrinsics, exposure_gains
@@ -182,6 +189,7 @@ def make_probe_setup(config: SimConfig, rng: np.random.Generator) -> ProbeSetup:
     if config.probe_mesh:
         path = Path(config.probe_mesh)
         raw = load_stl(path)
+        check_probe_extent(raw, path)
         mesh = (
             raw if config.probe_mesh_frame == "as-is" else raw.transformed(invert(probe_frame_from_mesh(raw)))
         )

@@ -7,8 +7,15 @@ from typing import Any, cast
 
 import numpy as np
 
+from mlrecon.errors import UserError
 from mlrecon.geometry.transforms import invert
-from mlrecon.render.mesh import Mesh, load_stl, make_linear_probe, probe_frame_from_mesh
+from mlrecon.render.mesh import (
+    Mesh,
+    check_probe_extent,
+    load_stl,
+    make_linear_probe,
+    probe_frame_from_mesh,
+)
 from mlrecon.runtime.stage import Stage, StageConfigError, StageContext
 
 
@@ -23,6 +30,7 @@ def probe_mesh_in_P(path: str | Path | None, frame: str = "auto") -> Mesh:
     if path is None:
         return make_linear_probe()
     mesh = load_stl(path)
+    check_probe_extent(mesh, path)
     if frame == "as-is":
         return mesh
     return mesh.transformed(invert(probe_frame_from_mesh(mesh)))
@@ -42,6 +50,8 @@ def probe_mesh_from_context(context: StageContext) -> Mesh:
         raise StageConfigError(f"probe.mesh: {path} is not a file (expected an STL of the probe in mm)")
     try:
         return probe_mesh_in_P(path, frame)
+    except UserError as e:  # it names the file and what was expected
+        raise StageConfigError(f"probe.mesh: {e}") from None
     except Exception as e:  # a broken STL: one sentence
         raise StageConfigError(f"probe.mesh: {path} could not be read as an STL probe mesh ({e})") from None
 
