@@ -443,7 +443,10 @@ class ICGTrackStage(TrackerStage):
             float, 1000.0, "motion filter: angular acceleration std of the hand, deg/s^2", min=1e-3
         ),
         "accel_sigma_trans": Param(
-            float, 1.0, "motion filter: linear acceleration std of the hand, m/s^2", min=1e-6
+            float,
+            5.0,
+            "motion filter: linear acceleration std of the hand, m/s^2 (a quick jerk turns at 10-20)",
+            min=1e-6,
         ),
         "data_information_scale": Param(
             float, 1.0, "motion filter: factor on the data's Gauss-Newton information", min=1e-6
