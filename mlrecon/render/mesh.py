@@ -486,6 +486,17 @@ def _probe_frame(mesh: Mesh, end_fraction: float) -> np.ndarray:
     return T
 
 
+def sample_surface(mesh: Mesh, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` points drawn uniformly by area on the mesh's surface: (n, 3) points, metres, and (n,) the index
+    of the face each lies on. The mesh must have a positive area."""
+    tri = mesh.triangles
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    i = rng.choice(len(tri), n, p=area / area.sum())
+    s, r = np.sqrt(rng.random(n)), rng.random(n)
+    p = tri[i, 0] * (1 - s)[:, None] + tri[i, 1] * (s * (1 - r))[:, None] + tri[i, 2] * (s * r)[:, None]
+    return p, i
+
+
 def half_turn_axis(
     mesh: Mesh,
     point: np.ndarray,
@@ -532,10 +543,7 @@ def half_turn_axis(
     area = 0.5 * np.linalg.norm(nrm, axis=1)
     if len(tri) == 0 or area.sum() <= 0:
         return None
-    rng = np.random.default_rng(seed)
-    i = rng.choice(len(tri), n_samples, p=area / area.sum())
-    s, r = np.sqrt(rng.random(n_samples)), rng.random(n_samples)
-    P = tri[i, 0] * (1 - s)[:, None] + tri[i, 1] * (s * (1 - r))[:, None] + tri[i, 2] * (s * r)[:, None]
+    P, i = sample_surface(mesh, n_samples, np.random.default_rng(seed))
     N = nrm[i] / np.maximum(2 * area[i], 1e-30)[:, None]
     tree = cKDTree(P)
     c0, a0 = np.asarray(point, float), np.asarray(direction, float) / np.linalg.norm(direction)

@@ -14,7 +14,7 @@ import hashlib
 import numpy as np
 
 from mlrecon.geometry.transforms import pose_difference
-from mlrecon.render.mesh import Mesh
+from mlrecon.render.mesh import Mesh, sample_surface
 from mlrecon.render.rasterizer import RenderResult, render
 
 
@@ -357,15 +357,8 @@ def half_turn_asymmetry(
     if len(tri) == 0 or area.sum() <= 0:
         return 0.0, 0.0
     rng = np.random.default_rng(seed)
-
-    def sample() -> tuple[np.ndarray, np.ndarray]:
-        i = rng.choice(len(tri), n_samples, p=area / area.sum())
-        s, r = np.sqrt(rng.random(n_samples)), rng.random(n_samples)
-        p = tri[i, 0] * (1 - s)[:, None] + tri[i, 1] * (s * (1 - r))[:, None] + tri[i, 2] * (s * r)[:, None]
-        return p, i
-
-    P, iP = sample()
-    Q, iQ = sample()
+    P, iP = sample_surface(mesh, n_samples, rng)
+    Q, iQ = sample_surface(mesh, n_samples, rng)
     Q = Q @ FLIP[:3, :3].T
     d, j = cKDTree(P).query(Q)
     geometry = float(np.mean(d > tol_m))
