@@ -368,8 +368,9 @@ def test_the_stage_caps_the_region_terms_line_spacing(tmp_path: Path) -> None:
 
 def test_the_stage_follows_a_probe_shaken_back_and_forth(probe_vm) -> None:  # type: ignore[no-untyped-def]
     """A probe shaken 40 mm either way at 3 Hz (0.75 m/s, 14 m/s^2 at the turns: a quick jerk of a hand):
-    with the stage's motion filter the track follows every frame; with a hand's acceleration taken as
-    1 m/s^2 (the default until session 12) the velocity lags behind the first turn and the track is lost."""
+    with the stage's motion filter the turns are manoeuvres, tracked again with the filter loosened, and
+    the track follows every frame; without that (a hand's acceleration taken as 1 m/s^2 throughout) the
+    velocity lags behind the first turn and the track is lost. Scanning steadily, nothing is redone."""
     from mlrecon.stages.track import ICGTrackStage, icg_config
 
     rng = np.random.default_rng(3)
@@ -377,15 +378,21 @@ def test_the_stage_follows_a_probe_shaken_back_and_forth(probe_vm) -> None:  # t
     t = np.arange(30) / 30.0
     poses = [sc.probe_pose_W(0.04 * np.cos(6 * np.pi * ti), 0.0, np.array([0.0, 0.15, 0.0])) for ti in t]
     frames = [sc.render(T, rng) for T in poses]
+    steady = [sc.render(T, rng) for T in sc.sweep(15, rng, length_m=0.02)]
     pv = {k: p.default for k, p in ICGTrackStage.params.items()}
-    worst = {}
-    for accel in (float(pv["accel_sigma_trans"]), 1.0):
-        tr = ICGTracker(probe_vm, sc.K, icg_config({**pv, "accel_sigma_trans": accel}))
+    worst, redone = {}, {}
+    for gate in (float(pv["manoeuvre_gate_m"]), 0.0):
+        tr = ICGTracker(probe_vm, sc.K, icg_config({**pv, "manoeuvre_gate_m": gate}))
         tr.reset(frames[0].T_C_P, frames[0].color, frames[0].depth)
         e = []
         for f in frames[1:]:
             r = tr.track(f.color, f.depth, dt=1.0 / 30.0)
             e.append(float(np.linalg.norm(r.T[:3, 3] - f.T_C_P[:3, 3])) if r.valid else np.inf)
-        worst[accel] = max(e)
-    assert worst[float(pv["accel_sigma_trans"])] < 0.002
-    assert worst[1.0] > 0.01
+        worst[gate], redone[gate] = max(e), tr.manoeuvres
+    assert worst[float(pv["manoeuvre_gate_m"])] < 0.002 and redone[float(pv["manoeuvre_gate_m"])] > 0
+    assert worst[0.0] > 0.01 and redone[0.0] == 0
+    tr = ICGTracker(probe_vm, sc.K, icg_config(pv))
+    tr.reset(steady[0].T_C_P, steady[0].color, steady[0].depth)
+    for f in steady[1:]:
+        assert tr.track(f.color, f.depth, dt=1.0 / 30.0).valid
+    assert tr.manoeuvres == 0

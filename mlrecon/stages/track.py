@@ -93,6 +93,8 @@ def icg_config(pv: dict[str, Any]) -> ICGConfig:
         motion_filter=bool(pv["motion_filter"]),
         accel_sigma_rot=float(np.radians(pv["accel_sigma_rot_dps2"])),
         accel_sigma_trans=float(pv["accel_sigma_trans"]),
+        manoeuvre_gate_m=float(pv["manoeuvre_gate_m"]),
+        manoeuvre_accel_sigma_trans=float(pv["manoeuvre_accel_sigma_trans"]),
         data_information_scale=float(pv["data_information_scale"]),
         attached=bool(pv["attached_surface"]),
         attached_sigma_m=float(pv["attached_sigma_m"]),
@@ -443,9 +445,19 @@ class ICGTrackStage(TrackerStage):
             float, 1000.0, "motion filter: angular acceleration std of the hand, deg/s^2", min=1e-3
         ),
         "accel_sigma_trans": Param(
+            float, 1.0, "motion filter: linear acceleration std of the hand, m/s^2", min=1e-6
+        ),
+        "manoeuvre_gate_m": Param(
+            float,
+            0.003,
+            "motion filter: a frame whose pose lands farther than this from the prediction (metres) is "
+            "tracked again with manoeuvre_accel_sigma_trans (0: never)",
+            min=0.0,
+        ),
+        "manoeuvre_accel_sigma_trans": Param(
             float,
             5.0,
-            "motion filter: linear acceleration std of the hand, m/s^2 (a quick jerk turns at 10-20)",
+            "motion filter: linear acceleration std in a manoeuvre (a quick jerk turns at 10-20 m/s^2)",
             min=1e-6,
         ),
         "data_information_scale": Param(

@@ -58,6 +58,10 @@ class ICGConfig:
     changes by about ``accel_sigma * dt`` between frames), ``pose_sigma_*`` (rad, m per frame) an extra
     random walk of the pose, ``velocity_sigma_*`` (rad/s, m/s) the uncertainty of the
     velocity after a reset, ``data_information_scale`` the factor on the data's Gauss-Newton information.
+    A manoeuvre (``manoeuvre_gate_m`` > 0): when a frame's pose lands more than that far from the
+    prediction, the frame is tracked again from there with ``manoeuvre_accel_sigma_trans`` in place of
+    ``accel_sigma_trans``, and the velocity follows with that gain: a tight filter holds still scanning
+    steady, and at the turn of a quick jerk (10-20 m/s^2) it let the velocity lag for several frames.
 
     Attached surface (``attached``, :mod:`mlrecon.track.attached`): its points have depth noise
     ``attached_sigma_m``; a frame teaches it when at least ``attached_learn_fraction`` of the checkable
@@ -101,6 +105,8 @@ class ICGConfig:
     motion_filter: bool = False
     accel_sigma_rot: float = 17.5
     accel_sigma_trans: float = 1.0
+    manoeuvre_gate_m: float = 0.0
+    manoeuvre_accel_sigma_trans: float = 5.0
     pose_sigma_rot: float = 0.003
     pose_sigma_trans: float = 0.0005
     velocity_sigma_rot: float = 2.0
@@ -437,6 +443,7 @@ class ICGTracker:
         self.since_reset_s = 0.0
         self.conflict: list[np.ndarray] = []  # whitened probe-only offsets of the last frames
         self.attached_conflicts = 0  # times the attached surface was forgotten for disagreeing
+        self.manoeuvres = 0  # frames tracked again with the motion filter loosened (manoeuvre_gate_m)
         self.attached: AttachedSurface | None = None
         if self.cfg.attached:
             sp = view_model.surface_points.reshape(-1, 3)
@@ -605,15 +612,18 @@ class ICGTracker:
         ok &= facing
         return (pm[ok], nm[ok]), q[ok], w[ok]
 
-    def _predict(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _predict(
+        self, dt: float, accel_sigma_trans: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Constant-velocity prediction over ``dt`` seconds: pose (4, 4), its information (6, 6) and the
-        predicted state covariance (12, 12)."""
+        predicted state covariance (12, 12); ``accel_sigma_trans`` (m/s^2) in place of the configured one."""
         assert self.T is not None
         c = self.cfg
+        a_t = c.accel_sigma_trans if accel_sigma_trans is None else float(accel_sigma_trans)
         F = np.eye(12)
         F[:6, 6:] = dt * np.eye(6)
         q_pose = [c.pose_sigma_trans**2] * 3 + [c.pose_sigma_rot**2] * 3
-        q_vel = [(c.accel_sigma_trans * dt) ** 2] * 3 + [(c.accel_sigma_rot * dt) ** 2] * 3
+        q_vel = [(a_t * dt) ** 2] * 3 + [(c.accel_sigma_rot * dt) ** 2] * 3
         P = F @ self.P @ F.T + np.diag(q_pose + q_vel)
         T_pred = centred_step(self.T, self.velocity * dt, self.vm.center)
         return T_pred, np.linalg.inv(P[:6, :6]), P
@@ -667,76 +677,87 @@ class ICGTracker:
         else:
             T_pred, prior, P_pred = self.T.copy(), np.zeros((6, 6)), np.zeros((12, 12))
         T = T_pred.copy()
-        H_data = np.zeros((6, 6))
-        H_probe_c = np.zeros((6, 6))
-        probe_offset = np.zeros(6)
         attached_pts = self.attached.points() if self.attached is not None else None
-        for k in range(cfg.n_passes):
-            radius = cfg.depth_radii_m[min(k, len(cfg.depth_radii_m) - 1)]
-            scale = cfg.region_scales_px[min(k, len(cfg.region_scales_px) - 1)]
-            sp, sn, cp, cn = self._view_points(T)
-            q, ok, _, _ = depth_correspondences(sp, sn, depth, self.K, radius, cfg.occlusion_m)
-            n_d = int(np.sum(ok))
-            if use_region:
-                c0, e0, mu, var, rok, n_r = self._region_system(color, cp, cn, scale, depth, sp)
-            # model points in the model frame of this pass's view, kept fixed across the iterations
-            Tinv_R, Tinv_t = T[:3, :3].T, -T[:3, :3].T @ T[:3, 3]
-            sp_m, sn_m = sp[ok] @ Tinv_R.T + Tinv_t, sn[ok] @ Tinv_R.T
-            q_ok = q[ok]
-            w_d = np.ones(len(q_ok))
-            n_probe = len(q_ok)
-            if attached_pts is not None:
-                (a_p, a_n), a_q, aw = self._attached_correspondences(attached_pts, T, depth, radius)
-                sp_m, sn_m = np.vstack([sp_m, a_p]), np.vstack([sn_m, a_n])
-                q_ok = np.vstack([q_ok, a_q])
-                w_d = np.concatenate([w_d, aw * (cfg.depth_sigma_m / cfg.attached_sigma_m) ** 2])
-                n_d = len(q_ok)
-            if use_region:
-                cp_m = cp[rok] @ Tinv_R.T + Tinv_t
-                c0r, e0r, mur = c0[rok], e0[rok], mu[rok]
-                wr = cfg.region_weight / np.maximum(var[rok], cfg.region_sigma_min_px**2)
-            for _ in range(cfg.n_iterations):
-                R, t = T[:3, :3], T[:3, 3]
-                H = np.zeros((6, 6))
-                g = np.zeros(6)
-                H_att = np.zeros((6, 6))
-                ga = np.zeros(6)
-                if n_d:
-                    p = sp_m @ R.T + t
-                    n = sn_m @ R.T
-                    Hd, gd = depth_system(p[:n_probe], n[:n_probe], q_ok[:n_probe], cfg.depth_sigma_m)
-                    H += Hd
-                    g += gd
-                    if n_d > n_probe:
-                        a = slice(n_probe, None)
-                        H_att, ga = depth_system(p[a], n[a], q_ok[a], cfg.depth_sigma_m, w_d[a])
-                        g += ga
-                if use_region and n_r:
-                    pc = cp_m @ R.T + t
-                    if np.all(pc[:, 2] > 1e-3):
-                        x = project(self.K, pc)
-                        r = np.sum(e0r * (x - c0r), axis=1) - mur
-                        Jx = projection_jacobian(self.K, pc)  # (N, 2, 6)
-                        J = np.einsum("ni,nij->nj", e0r, Jx)
-                        w = region_weights(r, wr, cfg.region_weight, cfg.region_robust_c)
-                        H += (J * w[:, None]).T @ J
-                        g += (J * w[:, None]).T @ r
-                if n_d == 0 and n_r == 0:
-                    break
-                H_probe = H.copy()  # the probe's own evidence, without what it learned of the hand
-                H += H_att
-                if centred:
-                    # the camera-frame system in the twist about the model centre (model axes)
-                    A = centred_adjoint(T, c_m)
-                    H_data = A.T @ H @ A
-                    H_probe_c = A.T @ H_probe @ A
-                    e = centred_deviation(T, T_pred, c_m)
-                    d = -np.linalg.solve(H_data + lam + prior, A.T @ g + prior @ e)
-                    # where the probe's own evidence alone would put the pose, from the pose after this step
-                    probe_offset = -np.linalg.solve(H_probe_c + lam, A.T @ (g - ga)) - d
-                    T = se3_exp(A @ d) @ T
-                else:
-                    T = se3_exp(-np.linalg.solve(H + lam, g)) @ T
+        # Two attempts at most: a second, from where the first left the pose, with the motion filter
+        # loosened when the data pulled the pose far from the prediction (a manoeuvre, such as the turn of
+        # a quick jerk, where the hand accelerates at 10-20 m/s^2).
+        for attempt in range(2):
+            H_data = np.zeros((6, 6))
+            H_probe_c = np.zeros((6, 6))
+            probe_offset = np.zeros(6)
+            for k in range(cfg.n_passes):
+                radius = cfg.depth_radii_m[min(k, len(cfg.depth_radii_m) - 1)]
+                scale = cfg.region_scales_px[min(k, len(cfg.region_scales_px) - 1)]
+                sp, sn, cp, cn = self._view_points(T)
+                q, ok, _, _ = depth_correspondences(sp, sn, depth, self.K, radius, cfg.occlusion_m)
+                n_d = int(np.sum(ok))
+                if use_region:
+                    c0, e0, mu, var, rok, n_r = self._region_system(color, cp, cn, scale, depth, sp)
+                # model points in the model frame of this pass's view, kept fixed across the iterations
+                Tinv_R, Tinv_t = T[:3, :3].T, -T[:3, :3].T @ T[:3, 3]
+                sp_m, sn_m = sp[ok] @ Tinv_R.T + Tinv_t, sn[ok] @ Tinv_R.T
+                q_ok = q[ok]
+                w_d = np.ones(len(q_ok))
+                n_probe = len(q_ok)
+                if attached_pts is not None:
+                    (a_p, a_n), a_q, aw = self._attached_correspondences(attached_pts, T, depth, radius)
+                    sp_m, sn_m = np.vstack([sp_m, a_p]), np.vstack([sn_m, a_n])
+                    q_ok = np.vstack([q_ok, a_q])
+                    w_d = np.concatenate([w_d, aw * (cfg.depth_sigma_m / cfg.attached_sigma_m) ** 2])
+                    n_d = len(q_ok)
+                if use_region:
+                    cp_m = cp[rok] @ Tinv_R.T + Tinv_t
+                    c0r, e0r, mur = c0[rok], e0[rok], mu[rok]
+                    wr = cfg.region_weight / np.maximum(var[rok], cfg.region_sigma_min_px**2)
+                for _ in range(cfg.n_iterations):
+                    R, t = T[:3, :3], T[:3, 3]
+                    H = np.zeros((6, 6))
+                    g = np.zeros(6)
+                    H_att = np.zeros((6, 6))
+                    ga = np.zeros(6)
+                    if n_d:
+                        p = sp_m @ R.T + t
+                        n = sn_m @ R.T
+                        Hd, gd = depth_system(p[:n_probe], n[:n_probe], q_ok[:n_probe], cfg.depth_sigma_m)
+                        H += Hd
+                        g += gd
+                        if n_d > n_probe:
+                            a = slice(n_probe, None)
+                            H_att, ga = depth_system(p[a], n[a], q_ok[a], cfg.depth_sigma_m, w_d[a])
+                            g += ga
+                    if use_region and n_r:
+                        pc = cp_m @ R.T + t
+                        if np.all(pc[:, 2] > 1e-3):
+                            x = project(self.K, pc)
+                            r = np.sum(e0r * (x - c0r), axis=1) - mur
+                            Jx = projection_jacobian(self.K, pc)  # (N, 2, 6)
+                            J = np.einsum("ni,nij->nj", e0r, Jx)
+                            w = region_weights(r, wr, cfg.region_weight, cfg.region_robust_c)
+                            H += (J * w[:, None]).T @ J
+                            g += (J * w[:, None]).T @ r
+                    if n_d == 0 and n_r == 0:
+                        break
+                    H_probe = H.copy()  # the probe's own evidence, without what it learned of the hand
+                    H += H_att
+                    if centred:
+                        # the camera-frame system in the twist about the model centre (model axes)
+                        A = centred_adjoint(T, c_m)
+                        H_data = A.T @ H @ A
+                        H_probe_c = A.T @ H_probe @ A
+                        e = centred_deviation(T, T_pred, c_m)
+                        d = -np.linalg.solve(H_data + lam + prior, A.T @ g + prior @ e)
+                        # where the probe's own evidence alone would put the pose, from the pose after
+                        # this step
+                        probe_offset = -np.linalg.solve(H_probe_c + lam, A.T @ (g - ga)) - d
+                        T = se3_exp(A @ d) @ T
+                    else:
+                        T = se3_exp(-np.linalg.solve(H + lam, g)) @ T
+            if attempt or not (cfg.motion_filter and cfg.manoeuvre_gate_m > 0):
+                break
+            if np.linalg.norm(centred_deviation(T, T_pred, c_m)[:3]) <= cfg.manoeuvre_gate_m:
+                break
+            _, prior, P_pred = self._predict(dt, cfg.manoeuvre_accel_sigma_trans)
+            self.manoeuvres += 1
         # quality of the final pose
         sp, sn, _, _ = self._view_points(T)
         _, ok, occ, seen = depth_correspondences(sp, sn, depth, self.K, cfg.valid_radius_m, cfg.occlusion_m)
