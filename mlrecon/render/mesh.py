@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from mlrecon.errors import UserError
+from mlrecon.geometry.transforms import invert
 
 
 @dataclasses.dataclass
@@ -588,6 +589,23 @@ def half_turn_axis(
     if np.arccos(np.clip(a @ a0, -1.0, 1.0)) > max_turn_rad or np.linalg.norm(c - c0) > max_shift_m:
         return None
     return c, a
+
+
+def load_probe_stl(path: str | Path, frame: str = "auto") -> Mesh:
+    """A probe STL (millimetres) in {P}, metres: moved there by :func:`probe_frame_from_mesh` (``frame``
+    "auto") or taken as it is ("as-is": the file is already in probe coordinates). The one reading of a
+    probe file that the simulator and the tracking chain share.
+
+    Raises
+    ------
+    UserError
+        The file is not a readable STL, or its size is not a probe's (:func:`check_probe_extent`).
+    """
+    mesh = load_stl(path)
+    check_probe_extent(mesh, path)
+    if frame == "as-is":
+        return mesh
+    return mesh.transformed(invert(probe_frame_from_mesh(mesh)))
 
 
 def face_width_of(mesh_in_P: Mesh, depth: float = 0.003) -> float:

@@ -32,15 +32,8 @@ import numpy as np
 
 import mlrecon
 from mlrecon.errors import UserError
-from mlrecon.geometry.transforms import invert, make_T, so3_exp
-from mlrecon.render.mesh import (
-    Mesh,
-    check_probe_extent,
-    face_width_of,
-    load_stl,
-    make_linear_probe,
-    probe_frame_from_mesh,
-)
+from mlrecon.geometry.transforms import make_T, so3_exp
+from mlrecon.render.mesh import Mesh, face_width_of, load_probe_stl, make_linear_probe
 from mlrecon.runtime.messages import Calibration, CameraInfo, Image, Pose, Scalar, Text, Volume
 from mlrecon.sim.bmode import UltrasoundConfig, label_echo, synthesize, tissue_scatterers
 from mlrecon.sim.camera import ColorNoiseModel, DepthNoiseModel, astra2_intrinsics, exposure_gains
@@ -188,11 +181,7 @@ def make_probe_setup(config: SimConfig, rng: np.random.Generator) -> ProbeSetup:
     """Load or generate the probe mesh, bring it into {P}, size the B-mode image to its face."""
     if config.probe_mesh:
         path = Path(config.probe_mesh)
-        raw = load_stl(path)
-        check_probe_extent(raw, path)
-        mesh = (
-            raw if config.probe_mesh_frame == "as-is" else raw.transformed(invert(probe_frame_from_mesh(raw)))
-        )
+        mesh = load_probe_stl(path, config.probe_mesh_frame)
         src = str(path)
         sha = hashlib.sha256(path.read_bytes()).hexdigest()
     else:

@@ -8,14 +8,7 @@ from typing import Any, cast
 import numpy as np
 
 from mlrecon.errors import UserError
-from mlrecon.geometry.transforms import invert
-from mlrecon.render.mesh import (
-    Mesh,
-    check_probe_extent,
-    load_stl,
-    make_linear_probe,
-    probe_frame_from_mesh,
-)
+from mlrecon.render.mesh import Mesh, load_probe_stl, make_linear_probe
 from mlrecon.runtime.stage import Stage, StageConfigError, StageContext
 
 
@@ -29,11 +22,7 @@ def probe_mesh_in_P(path: str | Path | None, frame: str = "auto") -> Mesh:
     """
     if path is None:
         return make_linear_probe()
-    mesh = load_stl(path)
-    check_probe_extent(mesh, path)
-    if frame == "as-is":
-        return mesh
-    return mesh.transformed(invert(probe_frame_from_mesh(mesh)))
+    return load_probe_stl(path, frame)
 
 
 def probe_mesh_from_context(context: StageContext) -> Mesh:
