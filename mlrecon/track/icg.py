@@ -643,6 +643,98 @@ class ICGTracker:
         self.P = 0.5 * (self.P + self.P.T)
         self.velocity = v
 
+    def _passes(
+        self,
+        T: np.ndarray,
+        T_pred: np.ndarray,
+        prior: np.ndarray,
+        color: np.ndarray,
+        depth: np.ndarray,
+        use_region: bool,
+        lam: np.ndarray,
+        centred: bool,
+        attached_pts: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, int]:
+        """The frame's correspondence passes from pose ``T`` (4, 4), each with its Gauss-Newton iterations,
+        the step damped by ``lam`` (6, 6) and, in the motion filter, pulled towards ``T_pred`` with the
+        information ``prior`` (6, 6). Returns the pose, the data's information and the probe's own
+        (6, 6, twists about the model centre; zeros without ``centred``), the offset to where the probe's
+        own evidence alone would put the pose (6,), and the last pass's depth and region counts."""
+        cfg = self.cfg
+        c_m = self.vm.center
+        n_d = n_r = 0
+        H_data = np.zeros((6, 6))
+        H_probe_c = np.zeros((6, 6))
+        probe_offset = np.zeros(6)
+        for k in range(cfg.n_passes):
+            radius = cfg.depth_radii_m[min(k, len(cfg.depth_radii_m) - 1)]
+            scale = cfg.region_scales_px[min(k, len(cfg.region_scales_px) - 1)]
+            sp, sn, cp, cn = self._view_points(T)
+            q, ok, _, _ = depth_correspondences(sp, sn, depth, self.K, radius, cfg.occlusion_m)
+            n_d = int(np.sum(ok))
+            if use_region:
+                c0, e0, mu, var, rok, n_r = self._region_system(color, cp, cn, scale, depth, sp)
+            # model points in the model frame of this pass's view, kept fixed across the iterations
+            Tinv_R, Tinv_t = T[:3, :3].T, -T[:3, :3].T @ T[:3, 3]
+            sp_m, sn_m = sp[ok] @ Tinv_R.T + Tinv_t, sn[ok] @ Tinv_R.T
+            q_ok = q[ok]
+            w_d = np.ones(len(q_ok))
+            n_probe = len(q_ok)
+            if attached_pts is not None:
+                (a_p, a_n), a_q, aw = self._attached_correspondences(attached_pts, T, depth, radius)
+                sp_m, sn_m = np.vstack([sp_m, a_p]), np.vstack([sn_m, a_n])
+                q_ok = np.vstack([q_ok, a_q])
+                w_d = np.concatenate([w_d, aw * (cfg.depth_sigma_m / cfg.attached_sigma_m) ** 2])
+                n_d = len(q_ok)
+            if use_region:
+                cp_m = cp[rok] @ Tinv_R.T + Tinv_t
+                c0r, e0r, mur = c0[rok], e0[rok], mu[rok]
+                wr = cfg.region_weight / np.maximum(var[rok], cfg.region_sigma_min_px**2)
+            for _ in range(cfg.n_iterations):
+                R, t = T[:3, :3], T[:3, 3]
+                H = np.zeros((6, 6))
+                g = np.zeros(6)
+                H_att = np.zeros((6, 6))
+                ga = np.zeros(6)
+                if n_d:
+                    p = sp_m @ R.T + t
+                    n = sn_m @ R.T
+                    Hd, gd = depth_system(p[:n_probe], n[:n_probe], q_ok[:n_probe], cfg.depth_sigma_m)
+                    H += Hd
+                    g += gd
+                    if n_d > n_probe:
+                        a = slice(n_probe, None)
+                        H_att, ga = depth_system(p[a], n[a], q_ok[a], cfg.depth_sigma_m, w_d[a])
+                        g += ga
+                if use_region and n_r:
+                    pc = cp_m @ R.T + t
+                    if np.all(pc[:, 2] > 1e-3):
+                        x = project(self.K, pc)
+                        r = np.sum(e0r * (x - c0r), axis=1) - mur
+                        Jx = projection_jacobian(self.K, pc)  # (N, 2, 6)
+                        J = np.einsum("ni,nij->nj", e0r, Jx)
+                        w = region_weights(r, wr, cfg.region_weight, cfg.region_robust_c)
+                        H += (J * w[:, None]).T @ J
+                        g += (J * w[:, None]).T @ r
+                if n_d == 0 and n_r == 0:
+                    break
+                H_probe = H.copy()  # the probe's own evidence, without what it learned of the hand
+                H += H_att
+                if centred:
+                    # the camera-frame system in the twist about the model centre (model axes)
+                    A = centred_adjoint(T, c_m)
+                    H_data = A.T @ H @ A
+                    H_probe_c = A.T @ H_probe @ A
+                    e = centred_deviation(T, T_pred, c_m)
+                    d = -np.linalg.solve(H_data + lam + prior, A.T @ g + prior @ e)
+                    # where the probe's own evidence alone would put the pose, from the pose after
+                    # this step
+                    probe_offset = -np.linalg.solve(H_probe_c + lam, A.T @ (g - ga)) - d
+                    T = se3_exp(A @ d) @ T
+                else:
+                    T = se3_exp(-np.linalg.solve(H + lam, g)) @ T
+        return T, H_data, H_probe_c, probe_offset, n_d, n_r
+
     def track(self, color: np.ndarray, depth: np.ndarray, dt: float = 1.0 / 30.0) -> TrackResult:
         """Track one frame from the current pose.
 
@@ -665,7 +757,6 @@ class ICGTracker:
         cfg = self.cfg
         depth = np.asarray(depth)
         use_region = cfg.use_region and self.hist.initialized
-        n_d = n_r = 0
         centred = cfg.centred_step or cfg.motion_filter
         if centred:
             lam = np.diag([cfg.centred_tikhonov_trans] * 3 + [cfg.centred_tikhonov_rot] * 3)
@@ -678,86 +769,17 @@ class ICGTracker:
             T_pred, prior, P_pred = self.T.copy(), np.zeros((6, 6)), np.zeros((12, 12))
         T = T_pred.copy()
         attached_pts = self.attached.points() if self.attached is not None else None
-        # Two attempts at most: a second, from where the first left the pose, with the motion filter
-        # loosened when the data pulled the pose far from the prediction (a manoeuvre, such as the turn of
-        # a quick jerk, where the hand accelerates at 10-20 m/s^2).
-        for attempt in range(2):
-            H_data = np.zeros((6, 6))
-            H_probe_c = np.zeros((6, 6))
-            probe_offset = np.zeros(6)
-            for k in range(cfg.n_passes):
-                radius = cfg.depth_radii_m[min(k, len(cfg.depth_radii_m) - 1)]
-                scale = cfg.region_scales_px[min(k, len(cfg.region_scales_px) - 1)]
-                sp, sn, cp, cn = self._view_points(T)
-                q, ok, _, _ = depth_correspondences(sp, sn, depth, self.K, radius, cfg.occlusion_m)
-                n_d = int(np.sum(ok))
-                if use_region:
-                    c0, e0, mu, var, rok, n_r = self._region_system(color, cp, cn, scale, depth, sp)
-                # model points in the model frame of this pass's view, kept fixed across the iterations
-                Tinv_R, Tinv_t = T[:3, :3].T, -T[:3, :3].T @ T[:3, 3]
-                sp_m, sn_m = sp[ok] @ Tinv_R.T + Tinv_t, sn[ok] @ Tinv_R.T
-                q_ok = q[ok]
-                w_d = np.ones(len(q_ok))
-                n_probe = len(q_ok)
-                if attached_pts is not None:
-                    (a_p, a_n), a_q, aw = self._attached_correspondences(attached_pts, T, depth, radius)
-                    sp_m, sn_m = np.vstack([sp_m, a_p]), np.vstack([sn_m, a_n])
-                    q_ok = np.vstack([q_ok, a_q])
-                    w_d = np.concatenate([w_d, aw * (cfg.depth_sigma_m / cfg.attached_sigma_m) ** 2])
-                    n_d = len(q_ok)
-                if use_region:
-                    cp_m = cp[rok] @ Tinv_R.T + Tinv_t
-                    c0r, e0r, mur = c0[rok], e0[rok], mu[rok]
-                    wr = cfg.region_weight / np.maximum(var[rok], cfg.region_sigma_min_px**2)
-                for _ in range(cfg.n_iterations):
-                    R, t = T[:3, :3], T[:3, 3]
-                    H = np.zeros((6, 6))
-                    g = np.zeros(6)
-                    H_att = np.zeros((6, 6))
-                    ga = np.zeros(6)
-                    if n_d:
-                        p = sp_m @ R.T + t
-                        n = sn_m @ R.T
-                        Hd, gd = depth_system(p[:n_probe], n[:n_probe], q_ok[:n_probe], cfg.depth_sigma_m)
-                        H += Hd
-                        g += gd
-                        if n_d > n_probe:
-                            a = slice(n_probe, None)
-                            H_att, ga = depth_system(p[a], n[a], q_ok[a], cfg.depth_sigma_m, w_d[a])
-                            g += ga
-                    if use_region and n_r:
-                        pc = cp_m @ R.T + t
-                        if np.all(pc[:, 2] > 1e-3):
-                            x = project(self.K, pc)
-                            r = np.sum(e0r * (x - c0r), axis=1) - mur
-                            Jx = projection_jacobian(self.K, pc)  # (N, 2, 6)
-                            J = np.einsum("ni,nij->nj", e0r, Jx)
-                            w = region_weights(r, wr, cfg.region_weight, cfg.region_robust_c)
-                            H += (J * w[:, None]).T @ J
-                            g += (J * w[:, None]).T @ r
-                    if n_d == 0 and n_r == 0:
-                        break
-                    H_probe = H.copy()  # the probe's own evidence, without what it learned of the hand
-                    H += H_att
-                    if centred:
-                        # the camera-frame system in the twist about the model centre (model axes)
-                        A = centred_adjoint(T, c_m)
-                        H_data = A.T @ H @ A
-                        H_probe_c = A.T @ H_probe @ A
-                        e = centred_deviation(T, T_pred, c_m)
-                        d = -np.linalg.solve(H_data + lam + prior, A.T @ g + prior @ e)
-                        # where the probe's own evidence alone would put the pose, from the pose after
-                        # this step
-                        probe_offset = -np.linalg.solve(H_probe_c + lam, A.T @ (g - ga)) - d
-                        T = se3_exp(A @ d) @ T
-                    else:
-                        T = se3_exp(-np.linalg.solve(H + lam, g)) @ T
-            if attempt or not (cfg.motion_filter and cfg.manoeuvre_gate_m > 0):
-                break
-            if np.linalg.norm(centred_deviation(T, T_pred, c_m)[:3]) <= cfg.manoeuvre_gate_m:
-                break
+        args = (T_pred, prior, color, depth, use_region, lam, centred, attached_pts)
+        T, H_data, H_probe_c, probe_offset, n_d, n_r = self._passes(T, *args)
+        gate = cfg.manoeuvre_gate_m
+        if cfg.motion_filter and gate > 0 and np.linalg.norm(centred_deviation(T, T_pred, c_m)[:3]) > gate:
+            # A manoeuvre (the turn of a quick jerk, where the hand accelerates at 10-20 m/s^2): the data
+            # pulled the pose far from the prediction. Track the frame again from there with the filter
+            # loosened; the velocity then follows with that gain.
             _, prior, P_pred = self._predict(dt, cfg.manoeuvre_accel_sigma_trans)
             self.manoeuvres += 1
+            args = (T_pred, prior, color, depth, use_region, lam, centred, attached_pts)
+            T, H_data, H_probe_c, probe_offset, n_d, n_r = self._passes(T, *args)
         # quality of the final pose
         sp, sn, _, _ = self._view_points(T)
         _, ok, occ, seen = depth_correspondences(sp, sn, depth, self.K, cfg.valid_radius_m, cfg.occlusion_m)
